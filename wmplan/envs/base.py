@@ -159,9 +159,42 @@ def scene_from_model(mj_model: mujoco.MjModel, floor_tiles: np.ndarray) -> Scene
     )
 
 
-def check_finite_action(action: jax.Array) -> jax.Array:
-    """True where an action f32 [..., A] is all finite -> bool [...] (traced check)."""
-    return jnp.all(jnp.isfinite(action), axis=-1)
+def sanitize_action(action: jax.Array, low: np.ndarray, high: np.ndarray, task: str):
+    """Clips an action f32 [A] to its bounds and neutralises non-finite entries.
+
+    Outside jit (a concrete array) a NaN/inf action raises at once. Inside jit it cannot
+    raise, so the non-finite action is replaced by zeros and flagged: the returned
+    `invalid` f32 [] is 1.0 there, and tasks report it as `metrics["invalid_action"]`.
+
+    Returns:
+      (action f32 [A] clipped, invalid f32 [])
+    """
+    if not isinstance(action, jax.core.Tracer):
+        bad = ~np.isfinite(np.asarray(action))
+        if bad.any():
+            raise ValueError(
+                f"action for task '{task}' must be finite, got {np.asarray(action)!r}"
+            )
+    finite = jnp.all(jnp.isfinite(action))
+    action = jnp.where(finite, action, 0.0)
+    action = jnp.clip(action, jnp.asarray(low), jnp.asarray(high))
+    return action, 1.0 - finite.astype(jnp.float32)
+
+
+class ScriptedPolicy(abc.ABC):
+    """A scripted exploration policy for data collection: pure functions of (key, state).
+
+    `init(key, state) -> pstate` and `act(key, state, pstate) -> (action f32 [A], pstate)`;
+    both are vmapped over environments by the collector.
+    """
+
+    @abc.abstractmethod
+    def init(self, key: jax.Array, state: State) -> Any:
+        """Policy state at the start of an episode."""
+
+    @abc.abstractmethod
+    def act(self, key: jax.Array, state: State, pstate: Any) -> tuple[jax.Array, Any]:
+        """The next action and policy state."""
 
 
 def apply_overrides(config: Any, overrides: Mapping[str, Any], task: str) -> Any:
