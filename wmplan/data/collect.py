@@ -1,0 +1,144 @@
+"""Batched data collection: thousands of MJX environments in one jitted scan, written to disk.
+
+Every episode is a pure function of `(seed, episode_id)`: its key is
+`fold_in(key(seed), episode_id)`, from which the task draws its layout, start and goal and the
+scripted exploration policy draws its behaviour. So the data does not depend on the batch
+size or on how a run was interrupted, and a resumed collection skips the shards already on
+disk and writes exactly the episodes an uninterrupted run would have written.
+
+Shard `k` holds episodes `[k * E, (k + 1) * E)` with `E = episodes_per_shard`, which is also
+the number of environments stepped in parallel; the last shard's batch is padded to `E` (the
+padding episodes are dropped) so one compiled program serves every shard.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from wmplan.data import format as fmt
+from wmplan.envs import registry
+from wmplan.envs.base import MjxEnv, ScriptedPolicy
+
+
+def episode_keys(seed: int, episode_ids: jax.Array) -> jax.Array:
+    """Keys [E] of episodes `episode_ids` i32 [E] of a collection seeded by `seed`."""
+    base = jax.random.key(seed)
+    return jax.vmap(lambda i: jax.random.fold_in(base, i))(episode_ids)
+
+
+def make_rollout(env: MjxEnv, policy: ScriptedPolicy, steps: int) -> Callable:
+    """A jitted function running one batch of episodes.
+
+    Returns:
+      `rollout(keys [E]) -> (obs {k: [E, steps + 1, ...]}, action f32 [E, steps, A],
+      layout_id i32 [E], metrics {k: f32 [E, steps]})`.
+    """
+    if steps < 1:
+        raise ValueError(f"steps must be >= 1, got {steps}")
+
+    def episode(key):
+        k_reset, k_policy, k_run = jax.random.split(key, 3)
+        state = env.reset(k_reset)
+        pstate = policy.init(k_policy, state)
+
+        def body(carry, k):
+            state, pstate = carry
+            action, pstate = policy.act(k, state, pstate)
+            state = env.step(state, action)
+            return (state, pstate), (state.obs, action, state.metrics)
+
+        _, (obs, action, metrics) = jax.lax.scan(
+            body, (state, pstate), jax.random.split(k_run, steps)
+        )
+        obs = jax.tree.map(lambda first, rest: jnp.concatenate([first[None], rest]), state.obs, obs)
+        layout = state.info.get("layout_id", jnp.int32(-1))
+        return obs, action, layout, metrics
+
+    return jax.jit(jax.vmap(episode))
+
+
+def dataset_metadata(env: MjxEnv, *, seed: int, episodes: int, steps: int, per_shard: int):
+    """The metadata.json content of a collection (see docs/data_format.md)."""
+    spec = env.observation_spec()
+    return {
+        "task": env.name,
+        "source": "collect",
+        "config": dataclasses.asdict(env.config),
+        "dt": env.dt,
+        "action_low": env.action_low.tolist(),
+        "action_high": env.action_high.tolist(),
+        "action_names": list(
+            getattr(env, "action_names", [f"a{i}" for i in range(env.action_size)])
+        ),
+        "obs": {k: {"shape": list(v.shape), "dtype": str(v.dtype)} for k, v in spec.items()},
+        "seed": int(seed),
+        "episodes_per_shard": int(per_shard),
+        "num_episodes": int(episodes),
+        "extra": {"steps": int(steps), "policy": "exploration"},
+    }
+
+
+def collect(
+    task: str,
+    *,
+    episodes: int,
+    steps: int,
+    out: str,
+    seed: int = 0,
+    episodes_per_shard: int = 256,
+    env_overrides: dict[str, Any] | None = None,
+    progress: bool = True,
+) -> fmt.Dataset:
+    """Collects `episodes` episodes of `steps` steps of `task` into the dataset at `out`.
+
+    Resumes: shards already complete on disk are kept, the rest are (re)written; a dataset
+    at `out` made with different settings raises `ValueError` naming the differing field.
+
+    Returns:
+      The dataset, opened for reading.
+    """
+    for name, value, lo in (
+        ("episodes", episodes, 1),
+        ("steps", steps, 1),
+        ("episodes_per_shard", episodes_per_shard, 1),
+    ):
+        if not isinstance(value, int) or isinstance(value, bool) or value < lo:
+            raise ValueError(f"{name} must be an int >= {lo}, got {value!r}")
+    env = registry.make(task, **(env_overrides or {}))
+    per_shard = min(episodes_per_shard, episodes)
+    meta = dataset_metadata(env, seed=seed, episodes=episodes, steps=steps, per_shard=per_shard)
+    fmt.create_dataset(out, meta)
+    num_shards = -(-episodes // per_shard)
+    todo = sorted(set(range(num_shards)) - set(fmt.complete_shards(out)))
+    if todo:
+        rollout = make_rollout(env, env.exploration_policy(), steps)
+        bar = tqdm(
+            total=len(todo) * per_shard, unit="ep", desc=f"collect {task}", disable=not progress
+        )
+        t0 = time.perf_counter()
+        for shard in todo:
+            ids = np.arange(shard * per_shard, (shard + 1) * per_shard)
+            obs, action, layout, _ = jax.device_get(
+                rollout(episode_keys(seed, jnp.asarray(ids, jnp.int32)))
+            )
+            keep = ids < episodes  # the last shard's padding episodes are dropped
+            eps = fmt.episodes_from_batch(
+                {k: v[keep] for k, v in obs.items()},
+                action[keep],
+                ids[keep].astype(np.int64),
+                np.asarray(layout)[keep].astype(np.int64),
+            )
+            fmt.write_shard(out, shard, fmt.pack_episodes(eps))
+            bar.update(per_shard)
+            rate = bar.n * steps / max(time.perf_counter() - t0, 1e-9)
+            bar.set_postfix(env_steps_per_s=f"{rate:,.0f}")
+        bar.close()
+    return fmt.Dataset(out)
