@@ -39,7 +39,11 @@ HELDOUT_OFFSET = 1_000_000
 
 _WALL_HALF_THICKNESS = 0.05
 _WALL_HALF_HEIGHT = 0.3
-_NUM_SEGMENTS = 8  # 4 half-walls (two interior lines split at their crossing) x 2 around a door
+_NUM_SEGMENTS = 8
+# MJX's sphere-box test (`sphere_convex` in 3.17) reports contacts only once the surfaces
+# overlap and ignores geom margins, so the robot can sink into a wall by at most the distance
+# it covers in one physics substep (< 4 cm at full speed) before the contact pushes it out.
+# Walls are 10 cm thick and the robot 30 cm wide: it can never pass through.
 _PALETTE = np.array(
     [
         [0.85, 0.20, 0.20],
@@ -74,7 +78,7 @@ class NavConfig:
     num_layouts: int = 1000
     control_dt: float = 0.25  # seconds per action (4 Hz, as NWM)
     physics_dt: float = 0.025
-    max_step: tuple = (0.5, 0.25, 0.6)  # |dx|, |dy| (m), |dyaw| (rad) per control step
+    max_step: tuple = (0.3, 0.15, 0.6)  # |dx|, |dy| (m), |dyaw| (rad) per control step
     goal_tolerance: float = 0.3  # metres, for metrics["success"]
 
     def validate(self) -> None:
@@ -401,8 +405,10 @@ class NavEnv(MjxEnv):
         # actuators' ctrlrange clips the force.
         inertia = jnp.asarray(self._dof_inertia)
 
+        v_max = 1.25 * jnp.asarray(self.config.max_step) / self.config.control_dt
+
         def ctrl_fn(d, i):
-            v_des = (target - d.qpos[:3]) / ((n - i) * dt)
+            v_des = jnp.clip((target - d.qpos[:3]) / ((n - i) * dt), -v_max, v_max)
             return inertia * (v_des - d.qvel[:3]) / dt
 
         data = self._physics_step(model, data, ctrl_fn)
