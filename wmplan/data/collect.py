@@ -14,6 +14,7 @@ padding episodes are dropped) so one compiled program serves every shard.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from collections.abc import Callable
 from typing import Any
@@ -65,6 +66,13 @@ def make_rollout(env: MjxEnv, policy: ScriptedPolicy, steps: int) -> Callable:
     return jax.jit(jax.vmap(episode))
 
 
+@functools.lru_cache(maxsize=8)
+def _cached_rollout(task: str, overrides: tuple, steps: int):
+    """(env, jitted rollout) per task config, so repeated collections compile once."""
+    env = registry.make(task, **dict(overrides))
+    return env, make_rollout(env, env.exploration_policy(), steps)
+
+
 def dataset_metadata(env: MjxEnv, *, seed: int, episodes: int, steps: int, per_shard: int):
     """The metadata.json content of a collection (see docs/data_format.md)."""
     spec = env.observation_spec()
@@ -112,14 +120,16 @@ def collect(
     ):
         if not isinstance(value, int) or isinstance(value, bool) or value < lo:
             raise ValueError(f"{name} must be an int >= {lo}, got {value!r}")
-    env = registry.make(task, **(env_overrides or {}))
+    frozen = tuple(
+        sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in (env_overrides or {}).items())
+    )
+    env, rollout = _cached_rollout(task, frozen, steps)
     per_shard = min(episodes_per_shard, episodes)
     meta = dataset_metadata(env, seed=seed, episodes=episodes, steps=steps, per_shard=per_shard)
     fmt.create_dataset(out, meta)
     num_shards = -(-episodes // per_shard)
     todo = sorted(set(range(num_shards)) - set(fmt.complete_shards(out)))
     if todo:
-        rollout = make_rollout(env, env.exploration_policy(), steps)
         bar = tqdm(
             total=len(todo) * per_shard, unit="ep", desc=f"collect {task}", disable=not progress
         )
