@@ -1,0 +1,184 @@
+"""The `wmplan` command: collect, import, show, tasks, quickstart.
+
+Thin by design: it parses arguments and calls library functions.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import os
+import pathlib
+import sys
+from typing import Any
+
+
+def _setup_jax() -> None:
+    # Deep MJX kinematic chains compile and run far faster on CPU without XLA's fusion
+    # emitters; GPUs ignore the flag.
+    flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_cpu_use_fusion_emitters" not in flags:
+        os.environ["XLA_FLAGS"] = (flags + " --xla_cpu_use_fusion_emitters=false").strip()
+
+
+def _parse_overrides(items: list[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise SystemExit(f"error: --set expects key=value, got {item!r}")
+        key, value = item.split("=", 1)
+        try:
+            parsed = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            parsed = {"true": True, "false": False}.get(value.lower(), value)
+        out[key.strip()] = parsed
+    return out
+
+
+def _cmd_tasks(args) -> int:
+    from wmplan.envs import registry
+
+    for name in registry.ALL_TASKS:
+        env = registry.make(name)
+        spec = {k: f"{v.dtype}{list(v.shape)}" for k, v in env.observation_spec().items()}
+        print(f"{name:12s} action_size={env.action_size} dt={env.dt:.3f}s obs={spec}")
+    return 0
+
+
+def _cmd_collect(args) -> int:
+    from wmplan.data.collect import collect
+
+    ds = collect(
+        args.task,
+        episodes=args.episodes,
+        steps=args.steps,
+        out=args.out,
+        seed=args.seed,
+        episodes_per_shard=args.episodes_per_shard,
+        env_overrides=_parse_overrides(args.set),
+        progress=not args.no_progress,
+    )
+    print(f"wrote {ds.num_episodes} episodes ({ds.num_frames} frames) to {args.out}")
+    if args.preview:
+        from wmplan.data.preview import save_dataset_preview
+
+        print("preview:", save_dataset_preview(ds, args.preview))
+    return 0
+
+
+def _cmd_import(args) -> int:
+    from wmplan.data.importers.nwm import import_nwm
+
+    ds = import_nwm(
+        args.src,
+        args.out,
+        dataset=args.dataset,
+        image_size=(args.image_size, args.image_size),
+        waypoint_spacing=args.waypoint_spacing,
+        episodes_per_shard=args.episodes_per_shard,
+        progress=not args.no_progress,
+    )
+    print(f"imported {ds.num_episodes} trajectories ({ds.num_frames} frames) to {args.out}")
+    return 0
+
+
+def _cmd_show(args) -> int:
+    from wmplan.data.format import Dataset
+    from wmplan.data.preview import save_dataset_preview
+
+    ds = Dataset(args.dataset)
+    print(ds)
+    path = save_dataset_preview(ds, args.out, num_episodes=args.episodes, num_frames=args.frames)
+    print("wrote", path)
+    return 0
+
+
+def _cmd_quickstart(args) -> int:
+    from wmplan.data.collect import collect
+    from wmplan.data.loader import WindowLoader
+    from wmplan.data.preview import save_dataset_preview
+
+    out = pathlib.Path(args.out)
+    print(f"[1/3] collecting {args.episodes} nav episodes x {args.steps} steps (MJX, batched)")
+    ds = collect(
+        "nav",
+        episodes=args.episodes,
+        steps=args.steps,
+        out=str(out / "data" / "nav"),
+        seed=args.seed,
+        episodes_per_shard=args.episodes,
+        env_overrides={"topdown": True},
+    )
+    print(f"      {ds}")
+    print("[2/3] reading training windows back (context 4, horizon 1)")
+    loader = WindowLoader(ds, context=4, horizon=1, batch_size=8, seed=args.seed)
+    batch = next(iter(loader.epoch(0)))
+    print("      batch:", {k: (v.dtype.name, v.shape) for k, v in batch.items()})
+    print("[3/3] writing a picture of the episodes")
+    path = save_dataset_preview(ds, out / "nav_episodes.png", num_episodes=4, num_frames=8)
+    print(f"done: {path}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="wmplan", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("tasks", help="list the registered MJX tasks")
+    s.set_defaults(fn=_cmd_tasks)
+
+    s = sub.add_parser("collect", help="collect a dataset with scripted exploration in MJX")
+    s.add_argument("--task", required=True, help="task name (see `wmplan tasks`)")
+    s.add_argument("--episodes", type=int, required=True)
+    s.add_argument("--steps", type=int, required=True, help="actions per episode")
+    s.add_argument("--out", required=True, help="dataset directory (resumes if it exists)")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--episodes-per-shard", type=int, default=256,
+                   help="episodes per shard = environments stepped in parallel")
+    s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a task config field, e.g. --set image_size=96")
+    s.add_argument("--preview", help="also write a PNG of a few episodes here")
+    s.add_argument("--no-progress", action="store_true")
+    s.set_defaults(fn=_cmd_collect)
+
+    s = sub.add_parser("import", help="import an external dataset")
+    isub = s.add_subparsers(dest="format", required=True)
+    n = isub.add_parser("nwm", help="NWM-format navigation data (RECON, SCAND, HuRoN, ...)")
+    n.add_argument("--src", required=True, help="folder of trajectory folders")
+    n.add_argument("--out", required=True)
+    n.add_argument("--dataset", required=True, help="e.g. recon, scand, sacson, tartan_drive")
+    n.add_argument("--image-size", type=int, default=64)
+    n.add_argument("--waypoint-spacing", type=float, default=None,
+                   help="metres per step (default: NWM's value for --dataset)")
+    n.add_argument("--episodes-per-shard", type=int, default=64)
+    n.add_argument("--no-progress", action="store_true")
+    n.set_defaults(fn=_cmd_import)
+
+    s = sub.add_parser("show", help="write a picture of a dataset's episodes")
+    s.add_argument("dataset")
+    s.add_argument("--out", required=True, help="PNG path")
+    s.add_argument("--episodes", type=int, default=4)
+    s.add_argument("--frames", type=int, default=8)
+    s.set_defaults(fn=_cmd_show)
+
+    s = sub.add_parser("quickstart", help="the embedded default job (CPU-friendly sizes)")
+    s.add_argument("--out", default="runs/quickstart")
+    s.add_argument("--episodes", type=int, default=16)
+    s.add_argument("--steps", type=int, default=24)
+    s.add_argument("--seed", type=int, default=0)
+    s.set_defaults(fn=_cmd_quickstart)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    _setup_jax()
+    try:
+        return args.fn(args)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
