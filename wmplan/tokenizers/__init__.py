@@ -1,0 +1,1 @@
+"""Tokenizers: FSQ quantization (`fsq`), and the image tokenizers built on it."""

@@ -1,0 +1,1 @@
+"""World models over token sequences; `maskgit` holds the shared masked-token machinery."""
