@@ -78,29 +78,54 @@ def bench_task(task: str, batch: int, steps: int, repeats: int, image_size: int)
     def render_only(states):
         # Re-render the reset observations: the renderer alone, no physics.
         def one(state):
-            return env._obs(env._model(state.info.get("scene")), state.pipeline_state,
-                            state.info.get("scene"))["image"] if hasattr(env, "_obs") else None
+            return (
+                env._obs(
+                    env._model(state.info.get("scene")),
+                    state.pipeline_state,
+                    state.info.get("scene"),
+                )["image"]
+                if hasattr(env, "_obs")
+                else None
+            )
 
         return jax.vmap(one)(states)
 
-    out = {"task": task, "batch": batch, "steps": steps, "image_size": image_size,
-           "n_substeps": env.n_substeps}
+    out = {
+        "task": task,
+        "batch": batch,
+        "steps": steps,
+        "image_size": image_size,
+        "n_substeps": env.n_substeps,
+    }
     c, t = _time(physics, states, repeats=repeats)
     med = statistics.median(t)
     out["physics"] = {
-        "compile_s": c, "median_s": med, "min_s": min(t), "max_s": max(t),
+        "compile_s": c,
+        "median_s": med,
+        "min_s": min(t),
+        "max_s": max(t),
         "control_steps_per_s": batch * steps / med,
         "physics_steps_per_s": batch * steps * env.n_substeps / med,
     }
     c, t = _time(env_steps, states, actions, repeats=repeats)
     med = statistics.median(t)
-    out["env"] = {"compile_s": c, "median_s": med, "min_s": min(t), "max_s": max(t),
-                  "env_steps_per_s": batch * steps / med}
+    out["env"] = {
+        "compile_s": c,
+        "median_s": med,
+        "min_s": min(t),
+        "max_s": max(t),
+        "env_steps_per_s": batch * steps / med,
+    }
     if hasattr(env, "_obs"):
         c, t = _time(render_only, states, repeats=repeats)
         med = statistics.median(t)
-        out["render"] = {"compile_s": c, "median_s": med, "min_s": min(t), "max_s": max(t),
-                         "frames_per_s": batch / med}
+        out["render"] = {
+            "compile_s": c,
+            "median_s": med,
+            "min_s": min(t),
+            "max_s": max(t),
+            "frames_per_s": batch / med,
+        }
     return out
 
 
@@ -116,22 +141,30 @@ def main(argv=None):
     dev = jax.devices()[0]
     report = {
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "device": dev.device_kind, "platform": dev.platform, "jax": jax.__version__,
-        "host": platform.node(), "cpu_count": os.cpu_count(), "results": [],
+        "device": dev.device_kind,
+        "platform": dev.platform,
+        "jax": jax.__version__,
+        "host": platform.node(),
+        "cpu_count": os.cpu_count(),
+        "results": [],
     }
     print(f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}")
-    hdr = (f"{'task':8s} {'B':>5s} {'physics ctrl/s':>15s} {'physics steps/s':>16s} "
-           f"{'render fr/s':>12s} {'env steps/s':>12s} {'compile s':>10s}")
+    hdr = (
+        f"{'task':8s} {'B':>5s} {'physics ctrl/s':>15s} {'physics steps/s':>16s} "
+        f"{'render fr/s':>12s} {'env steps/s':>12s} {'compile s':>10s}"
+    )
     print(hdr)
     for task in args.tasks:
         for b in args.batch:
             r = bench_task(task, b, args.steps, args.repeats, args.image_size)
             report["results"].append(r)
             render = r.get("render", {}).get("frames_per_s", float("nan"))
-            print(f"{task:8s} {b:5d} {r['physics']['control_steps_per_s']:15,.0f} "
-                  f"{r['physics']['physics_steps_per_s']:16,.0f} {render:12,.0f} "
-                  f"{r['env']['env_steps_per_s']:12,.0f} {r['env']['compile_s']:10.1f}",
-                  flush=True)
+            print(
+                f"{task:8s} {b:5d} {r['physics']['control_steps_per_s']:15,.0f} "
+                f"{r['physics']['physics_steps_per_s']:16,.0f} {render:12,.0f} "
+                f"{r['env']['env_steps_per_s']:12,.0f} {r['env']['compile_s']:10.1f}",
+                flush=True,
+            )
     if args.out:
         tmp = args.out + ".tmp"
         with open(tmp, "w") as f:

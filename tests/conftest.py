@@ -7,3 +7,8 @@ os.environ["XLA_FLAGS"] = (
     os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false"
 ).strip()
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
+# Threefry's random-bit kernels compile pathologically slowly on CPU with the flag above
+# (a tiny conv net's jitted init: ~90 s with threefry, ~5 s with rbg), and model inits draw
+# many multi-axis random tensors. The suite therefore uses the RngBitGenerator-based PRNG;
+# the library's default (threefry) is unchanged.
+os.environ.setdefault("JAX_DEFAULT_PRNG_IMPL", "rbg")

@@ -1,4 +1,4 @@
-"""The `wmplan` command: collect, import, show, tasks, quickstart.
+"""The `wmplan` command: collect, import, show, tasks, train, eval, quickstart.
 
 Thin by design: it parses arguments and calls library functions.
 """
@@ -93,6 +93,48 @@ def _cmd_show(args) -> int:
     return 0
 
 
+def _cmd_train_tokenizer(args) -> int:
+    from wmplan.train.tokenizer import TokenizerRun, train_tokenizer
+
+    overrides = _parse_overrides(args.set)
+    if args.kind == "compact":
+        overrides.setdefault("num_tokens", args.tokens)
+    run = TokenizerRun(
+        kind=args.kind,
+        preset=args.preset,
+        overrides=tuple(sorted(overrides.items())),
+        target_run=args.target,
+        batch_size=args.batch_size,
+        steps=args.steps,
+        lr=args.lr,
+        seed=args.seed,
+        log_every=args.log_every,
+        ckpt_every=args.ckpt_every,
+    )
+    _, _, history = train_tokenizer(args.data, args.out, run, progress=not args.no_progress)
+    last = history[-1] if history else {}
+    shown = {k: round(v, 4) for k, v in last.items() if isinstance(v, float)}
+    print(f"trained {args.kind} tokenizer to step {last.get('step')}: {shown}")
+    return 0
+
+
+def _cmd_eval_tokenizer(args) -> int:
+    from wmplan.eval.tokenizer import evaluate_tokenizers
+
+    report = evaluate_tokenizers(
+        args.runs, args.data, args.out, num_frames=args.frames, steps=args.steps
+    )
+    print(f"{'kind':8s} {'tokens':>6s} {'bits':>6s} {'PSNR':>6s} {'SSIM':>6s} {'tgt acc':>7s}")
+    for m in report["results"]:
+        acc = m.get("target_token_accuracy", float("nan"))
+        print(
+            f"{m['kind']:8s} {m['num_tokens']:6d} {m['bits_per_frame']:6.0f} "
+            f"{m['psnr']:6.2f} {m['ssim']:6.3f} {acc:7.3f}"
+        )
+    print("wrote", pathlib.Path(args.out) / "tokenizer_eval.json")
+    return 0
+
+
 def _cmd_quickstart(args) -> int:
     from wmplan.data.collect import collect
     from wmplan.data.loader import WindowLoader
@@ -133,10 +175,19 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--steps", type=int, required=True, help="actions per episode")
     s.add_argument("--out", required=True, help="dataset directory (resumes if it exists)")
     s.add_argument("--seed", type=int, default=0)
-    s.add_argument("--episodes-per-shard", type=int, default=256,
-                   help="episodes per shard = environments stepped in parallel")
-    s.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a task config field, e.g. --set image_size=96")
+    s.add_argument(
+        "--episodes-per-shard",
+        type=int,
+        default=256,
+        help="episodes per shard = environments stepped in parallel",
+    )
+    s.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a task config field, e.g. --set image_size=96",
+    )
     s.add_argument("--preview", help="also write a PNG of a few episodes here")
     s.add_argument("--no-progress", action="store_true")
     s.set_defaults(fn=_cmd_collect)
@@ -148,8 +199,12 @@ def build_parser() -> argparse.ArgumentParser:
     n.add_argument("--out", required=True)
     n.add_argument("--dataset", required=True, help="e.g. recon, scand, sacson, tartan_drive")
     n.add_argument("--image-size", type=int, default=64)
-    n.add_argument("--waypoint-spacing", type=float, default=None,
-                   help="metres per step (default: NWM's value for --dataset)")
+    n.add_argument(
+        "--waypoint-spacing",
+        type=float,
+        default=None,
+        help="metres per step (default: NWM's value for --dataset)",
+    )
     n.add_argument("--episodes-per-shard", type=int, default=64)
     n.add_argument("--no-progress", action="store_true")
     n.set_defaults(fn=_cmd_import)
@@ -160,6 +215,41 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--episodes", type=int, default=4)
     s.add_argument("--frames", type=int, default=8)
     s.set_defaults(fn=_cmd_show)
+
+    s = sub.add_parser("train", help="train a model")
+    tsub = s.add_subparsers(dest="what", required=True)
+    t = tsub.add_parser("tokenizer", help="train the target or the CompACT tokenizer")
+    t.add_argument("--kind", required=True, choices=["target", "compact"])
+    t.add_argument("--data", required=True, help="dataset directory (frames to train on)")
+    t.add_argument("--out", required=True, help="run directory (resumes if it exists)")
+    t.add_argument("--preset", default="small", choices=["tiny", "small", "paper"])
+    t.add_argument("--tokens", type=int, default=16, help="compact tokens per frame (8 or 16)")
+    t.add_argument("--target", help="compact: run directory of the trained target tokenizer")
+    t.add_argument("--steps", type=int, default=10_000)
+    t.add_argument("--batch-size", type=int, default=64)
+    t.add_argument("--lr", type=float, default=1e-4)
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--log-every", type=int, default=100)
+    t.add_argument("--ckpt-every", type=int, default=1000)
+    t.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a tokenizer config field, e.g. --set image_size=64",
+    )
+    t.add_argument("--no-progress", action="store_true")
+    t.set_defaults(fn=_cmd_train_tokenizer)
+
+    s = sub.add_parser("eval", help="evaluate trained models")
+    esub = s.add_subparsers(dest="what", required=True)
+    e = esub.add_parser("tokenizer", help="PSNR/SSIM, token accuracy, codebook use, speed")
+    e.add_argument("runs", nargs="+", help="tokenizer run directories")
+    e.add_argument("--data", required=True, help="held-out dataset directory")
+    e.add_argument("--out", required=True, help="folder for the JSON and the picture")
+    e.add_argument("--frames", type=int, default=256)
+    e.add_argument("--steps", type=int, default=None, help="compact decoding steps")
+    e.set_defaults(fn=_cmd_eval_tokenizer)
 
     s = sub.add_parser("quickstart", help="the embedded default job (CPU-friendly sizes)")
     s.add_argument("--out", default="runs/quickstart")

@@ -16,8 +16,16 @@ _EPS, _STEPS, _PER = 4, 5, 2
 @pytest.fixture(scope="module")
 def first(tmp_path_factory):
     out = tmp_path_factory.mktemp("nav") / "ds"
-    ds = collect("nav", episodes=_EPS, steps=_STEPS, out=str(out), seed=3,
-                 episodes_per_shard=_PER, env_overrides=_OVR, progress=False)
+    ds = collect(
+        "nav",
+        episodes=_EPS,
+        steps=_STEPS,
+        out=str(out),
+        seed=3,
+        episodes_per_shard=_PER,
+        env_overrides=_OVR,
+        progress=False,
+    )
     return out, ds
 
 
@@ -42,8 +50,7 @@ def test_dataset_contents(first):
 
 def test_loader_reads_collection(first):
     _, ds = first
-    loader = WindowLoader(ds, context=2, horizon=1, batch_size=4, seed=0,
-                          keys=("image", "pose"))
+    loader = WindowLoader(ds, context=2, horizon=1, batch_size=4, seed=0, keys=("image", "pose"))
     batch = next(iter(loader.epoch(0)))
     assert batch["image"].shape == (4, 3, 16, 16, 3)
     assert batch["action"].shape == (4, 2, 3)
@@ -51,14 +58,30 @@ def test_loader_reads_collection(first):
 
 def test_same_seed_same_data_and_batch_size_independent(first, tmp_path):
     _, ds = first
-    other = collect("nav", episodes=_EPS, steps=_STEPS, out=str(tmp_path / "b"), seed=3,
-                    episodes_per_shard=_PER, env_overrides=_OVR, progress=False)
+    other = collect(
+        "nav",
+        episodes=_EPS,
+        steps=_STEPS,
+        out=str(tmp_path / "b"),
+        seed=3,
+        episodes_per_shard=_PER,
+        env_overrides=_OVR,
+        progress=False,
+    )
     for e in range(_EPS):
         a, b = ds.episode(e), other.episode(e)
         np.testing.assert_array_equal(a["obs"]["image"], b["obs"]["image"])
         np.testing.assert_array_equal(a["action"], b["action"])
-    different = collect("nav", episodes=2, steps=_STEPS, out=str(tmp_path / "c"), seed=4,
-                        episodes_per_shard=_PER, env_overrides=_OVR, progress=False)
+    different = collect(
+        "nav",
+        episodes=2,
+        steps=_STEPS,
+        out=str(tmp_path / "c"),
+        seed=4,
+        episodes_per_shard=_PER,
+        env_overrides=_OVR,
+        progress=False,
+    )
     assert not np.array_equal(different.episode(0)["action"], ds.episode(0)["action"])
 
 
@@ -70,14 +93,29 @@ def test_resume_rewrites_only_missing_shards(first, tmp_path):
     shutil.copytree(out, copy)
     (copy / "shards" / "shard-00001.npz").unlink()
     mtime0 = (copy / "shards" / "shard-00000.npz").stat().st_mtime_ns
-    again = collect("nav", episodes=_EPS, steps=_STEPS, out=str(copy), seed=3,
-                    episodes_per_shard=_PER, env_overrides=_OVR, progress=False)
+    again = collect(
+        "nav",
+        episodes=_EPS,
+        steps=_STEPS,
+        out=str(copy),
+        seed=3,
+        episodes_per_shard=_PER,
+        env_overrides=_OVR,
+        progress=False,
+    )
     assert (copy / "shards" / "shard-00000.npz").stat().st_mtime_ns == mtime0  # kept
-    np.testing.assert_array_equal(again.episode(3)["obs"]["image"],
-                                  ds.episode(3)["obs"]["image"])
+    np.testing.assert_array_equal(again.episode(3)["obs"]["image"], ds.episode(3)["obs"]["image"])
     with pytest.raises(ValueError, match="steps"):
-        collect("nav", episodes=_EPS, steps=_STEPS + 1, out=str(copy), seed=3,
-                episodes_per_shard=_PER, env_overrides=_OVR, progress=False)
+        collect(
+            "nav",
+            episodes=_EPS,
+            steps=_STEPS + 1,
+            out=str(copy),
+            seed=3,
+            episodes_per_shard=_PER,
+            env_overrides=_OVR,
+            progress=False,
+        )
 
 
 @pytest.mark.parametrize("kw", [{"episodes": 0}, {"steps": 0}, {"episodes_per_shard": -1}])

@@ -61,8 +61,9 @@ def test_robot_never_passes_through_walls(env, fns):
             size = np.asarray(scene.geom_size[b, ids])
             quat = np.asarray(scene.geom_quat[b, ids])
             yaw = 2 * np.arctan2(quat[:, 3], quat[:, 0])
-            d = np.asarray(nav.box_clearance(jnp.asarray(pose[b : b + 1, :2]), pos[:, :2],
-                                             size[:, :2], yaw))[0]
+            d = np.asarray(
+                nav.box_clearance(jnp.asarray(pose[b : b + 1, :2]), pos[:, :2], size[:, :2], yaw)
+            )[0]
             d = np.where(pos[:, 2] > 0, d, np.inf)  # removed walls sit under the floor
             worst = min(worst, d.min())
         hits += int(np.asarray(state.metrics["collision"]).sum())
@@ -128,8 +129,14 @@ def test_exploration_policy_moves_within_bounds(env, fns):
 
 
 @pytest.mark.parametrize(
-    "field,value", [("image_size", 2), ("layout_split", "test"), ("control_dt", 0.31),
-                    ("max_step", (0.1, 0.1)), ("door_width", 0.2)]
+    "field,value",
+    [
+        ("image_size", 2),
+        ("layout_split", "test"),
+        ("control_dt", 0.31),
+        ("max_step", (0.1, 0.1)),
+        ("door_width", 0.2),
+    ],
 )
 def test_bad_config(field, value):
     with pytest.raises(ValueError, match=field):

@@ -44,8 +44,9 @@ def test_reset_step_shapes_and_finite(task):
     key = jax.random.key(1)
     for _ in range(3):
         key, sub = jax.random.split(key)
-        a = jax.random.uniform(sub, (env.action_size,), minval=env.action_low,
-                               maxval=env.action_high)
+        a = jax.random.uniform(
+            sub, (env.action_size,), minval=env.action_low, maxval=env.action_high
+        )
         state = step(state, a)
         for name, leaf in {**state.obs, **state.metrics}.items():
             assert np.all(np.isfinite(np.asarray(leaf, np.float32))), name

@@ -121,7 +121,9 @@ def collect(
         if not isinstance(value, int) or isinstance(value, bool) or value < lo:
             raise ValueError(f"{name} must be an int >= {lo}, got {value!r}")
     frozen = tuple(
-        sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in (env_overrides or {}).items())
+        sorted(
+            (k, tuple(v) if isinstance(v, list) else v) for k, v in (env_overrides or {}).items()
+        )
     )
     env, rollout = _cached_rollout(task, frozen, steps)
     per_shard = min(episodes_per_shard, episodes)

@@ -172,9 +172,7 @@ def sanitize_action(action: jax.Array, low: np.ndarray, high: np.ndarray, task: 
     if not isinstance(action, jax.core.Tracer):
         bad = ~np.isfinite(np.asarray(action))
         if bad.any():
-            raise ValueError(
-                f"action for task '{task}' must be finite, got {np.asarray(action)!r}"
-            )
+            raise ValueError(f"action for task '{task}' must be finite, got {np.asarray(action)!r}")
     finite = jnp.all(jnp.isfinite(action))
     action = jnp.where(finite, action, 0.0)
     action = jnp.clip(action, jnp.asarray(low), jnp.asarray(high))
@@ -207,8 +205,7 @@ def apply_overrides(config: Any, overrides: Mapping[str, Any], task: str) -> Any
     for key, value in overrides.items():
         if key not in fields:
             raise ValueError(
-                f"unknown config field '{key}' for task '{task}'; expected one of "
-                f"{sorted(fields)}"
+                f"unknown config field '{key}' for task '{task}'; expected one of {sorted(fields)}"
             )
         current = getattr(config, key)
         if isinstance(current, bool):

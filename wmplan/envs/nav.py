@@ -84,25 +84,36 @@ class NavConfig:
     def validate(self) -> None:
         def need(ok: bool, field: str, what: str):
             if not ok:
-                raise ValueError(f"nav config: {field} must be {what}, got {getattr(self, field)!r}")
+                raise ValueError(
+                    f"nav config: {field} must be {what}, got {getattr(self, field)!r}"
+                )
 
         need(8 <= self.image_size <= 1024, "image_size", "in [8, 1024]")
         need(8 <= self.topdown_size <= 1024, "topdown_size", "in [8, 1024]")
         need(10.0 <= self.fovy < 170.0, "fovy", "in [10, 170) degrees")
         need(self.arena_half >= 1.5, "arena_half", ">= 1.5 m")
         need(0 <= self.num_obstacles <= 32, "num_obstacles", "in [0, 32]")
-        need(2 * self.robot_radius + 0.1 < self.door_width < self.arena_half,
-             "door_width", "wider than the robot and narrower than half the arena")
+        need(
+            2 * self.robot_radius + 0.1 < self.door_width < self.arena_half,
+            "door_width",
+            "wider than the robot and narrower than half the arena",
+        )
         need(1 <= self.floor_tiles <= 64, "floor_tiles", "in [1, 64]")
         need(0.05 <= self.robot_radius <= 0.5, "robot_radius", "in [0.05, 0.5] m")
         need(self.layout_split in ("train", "heldout"), "layout_split", "'train' or 'heldout'")
         need(1 <= self.num_layouts < HELDOUT_OFFSET, "num_layouts", f"in [1, {HELDOUT_OFFSET})")
         need(self.physics_dt > 0, "physics_dt", "> 0")
         ratio = self.control_dt / self.physics_dt if self.physics_dt > 0 else 0.0
-        need(abs(ratio - round(ratio)) < 1e-6 and round(ratio) >= 1, "control_dt",
-             "a positive multiple of physics_dt")
-        need(len(self.max_step) == 3 and all(m > 0 for m in self.max_step), "max_step",
-             "three positive numbers (dx, dy, dyaw)")
+        need(
+            abs(ratio - round(ratio)) < 1e-6 and round(ratio) >= 1,
+            "control_dt",
+            "a positive multiple of physics_dt",
+        )
+        need(
+            len(self.max_step) == 3 and all(m > 0 for m in self.max_step),
+            "max_step",
+            "three positive numbers (dx, dy, dyaw)",
+        )
         need(self.goal_tolerance > 0, "goal_tolerance", "> 0")
 
 
@@ -122,7 +133,9 @@ def _mjcf(cfg: NavConfig) -> str:
             f'<geom name="seg{i}" type="box" pos="0 0 -5" size="0.1 {t} {h}" class="wall"/>'
         )
     for i in range(cfg.num_obstacles):
-        walls.append(f'<geom name="obst{i}" type="box" pos="0 0 -5" size="0.2 0.2 0.2" class="wall"/>')
+        walls.append(
+            f'<geom name="obst{i}" type="box" pos="0 0 -5" size="0.2 0.2 0.2" class="wall"/>'
+        )
     # A topdown camera sees the whole arena: tan(fovy/2) = (r + margin) / height.
     top_h = 3.0 * r
     top_fovy = math.degrees(2 * math.atan((r + 0.3) / top_h))
@@ -227,7 +240,8 @@ class NavEnv(MjxEnv):
         self._ego = name(mujoco.mjtObj.mjOBJ_CAMERA, "ego")
         self._top = name(mujoco.mjtObj.mjOBJ_CAMERA, "topdown")
         self._dof_inertia = np.array(
-            [mj_model.body_mass[self._robot_body]] * 2 + [mj_model.body_inertia[self._robot_body][2]],
+            [mj_model.body_mass[self._robot_body]] * 2
+            + [mj_model.body_inertia[self._robot_body][2]],
             np.float32,
         )
         # Geoms the robot can hit: outer walls, wall segments, obstacles.
@@ -339,8 +353,10 @@ class NavEnv(MjxEnv):
         tiles = room_hue[room] + 0.12 * jax.random.uniform(kt[1], (nt, nt, 3), minval=-1.0)
         tiles = jnp.clip(tiles, 0.0, 1.0)
 
-        rbound = jnp.asarray(m.geom_rbound, jnp.float32).at[self._solid].set(
-            box_rbound(size[self._solid])
+        rbound = (
+            jnp.asarray(m.geom_rbound, jnp.float32)
+            .at[self._solid]
+            .set(box_rbound(size[self._solid]))
         )
         return Scene(pos, quat, size, rgba, rbound, tiles)
 
