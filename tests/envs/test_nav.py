@@ -108,6 +108,8 @@ def test_goal_obs_and_metrics(env):
     goal = jax.jit(env.goal_obs)(state)
     assert goal["image"].shape == state.obs["image"].shape
     np.testing.assert_allclose(goal["pose"][:2], state.info["goal"][:2], atol=1e-5)
+    # the camera moved with the robot (a stale camera would show the start view again)
+    assert not np.array_equal(goal["image"], state.obs["image"])
     dist = np.linalg.norm(np.asarray(state.obs["pose"][:2] - state.info["goal"][:2]))
     np.testing.assert_allclose(float(state.metrics["goal_dist"]), dist, rtol=1e-5)
 

@@ -148,7 +148,10 @@ def _mjcf(cfg: NavConfig) -> str:
     return f"""
 <mujoco model="wmplan_nav">
   <option timestep="{cfg.physics_dt}" integrator="Euler" cone="pyramidal"
-          iterations="4" ls_iterations="8" gravity="0 0 0">
+          iterations="8" ls_iterations="8" gravity="0 0 0"
+          solver="CG" jacobian="sparse">
+    <!-- CG and the sparse mass-matrix factorisation keep LAPACK's batched Cholesky out of
+         the step: on 2-core CPUs it was seen to deadlock XLA's thread pool. -->
     <!-- The robot's parent is the world body; without this its contacts with the
          (world-body) walls would be filtered out. -->
     <flag filterparent="disable"/>
@@ -471,7 +474,7 @@ class NavEnv(MjxEnv):
         scene = state.info["scene"]
         model = self._model(scene)
         data = state.pipeline_state.replace(qpos=state.info["goal"], qvel=jnp.zeros(3))
-        data = mjx.kinematics(model, data)
+        data = mjx.forward(model, data)  # kinematics alone would leave the camera behind
         return self._obs(model, data, scene)
 
     def _metrics(self, data: mjx.Data, goal: jax.Array, invalid: jax.Array):
