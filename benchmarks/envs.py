@@ -23,7 +23,9 @@ import platform
 import statistics
 import time
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_use_fusion_emitters=false")
+from wmplan import runtime  # noqa: E402
+
+runtime.configure()
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402

@@ -2,10 +2,10 @@
 
 import os
 
+from wmplan import runtime
+
 # MJX's deep kinematic chains compile and run much faster on CPU without the fusion emitters.
-os.environ["XLA_FLAGS"] = (
-    os.environ.get("XLA_FLAGS", "") + " --xla_cpu_use_fusion_emitters=false"
-).strip()
+runtime.configure()
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 # Threefry's random-bit kernels compile pathologically slowly on CPU with the flag above
 # (a tiny conv net's jitted init: ~90 s with threefry, ~5 s with rbg), and model inits draw

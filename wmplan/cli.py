@@ -7,18 +7,15 @@ from __future__ import annotations
 
 import argparse
 import ast
-import os
 import pathlib
 import sys
 from typing import Any
 
 
 def _setup_jax() -> None:
-    # Deep MJX kinematic chains compile and run far faster on CPU without XLA's fusion
-    # emitters; GPUs ignore the flag.
-    flags = os.environ.get("XLA_FLAGS", "")
-    if "xla_cpu_use_fusion_emitters" not in flags:
-        os.environ["XLA_FLAGS"] = (flags + " --xla_cpu_use_fusion_emitters=false").strip()
+    from wmplan import runtime
+
+    runtime.configure()
 
 
 def _parse_overrides(items: list[str]) -> dict[str, Any]:

@@ -59,6 +59,10 @@ import numpy as np
 from mujoco import mjx
 from mujoco.mjx._src import ray as mjx_ray
 
+# Full f32 products: on GPUs the default precision rounds f32 matmul inputs to TF32 (10-bit
+# mantissa), which moves metre-scale geom positions by millimetres and breaks hit tests.
+_EXACT = jax.lax.Precision.HIGHEST
+
 _PLANE = int(mujoco.mjtGeom.mjGEOM_PLANE)
 _SPHERE = int(mujoco.mjtGeom.mjGEOM_SPHERE)
 _CAPSULE = int(mujoco.mjtGeom.mjGEOM_CAPSULE)
@@ -96,7 +100,7 @@ def _camera_dirs(cam_xmat: jax.Array, fovy_deg, width: int, height: int) -> jax.
             -jnp.ones(height * width, jnp.float32),
         ]
     )  # [3, R] in the camera frame, which looks along its -z
-    dirs = cam_xmat @ local
+    dirs = jnp.matmul(cam_xmat, local, precision=_EXACT)
     return dirs / jnp.linalg.norm(dirs, axis=0, keepdims=True)
 
 
@@ -269,7 +273,9 @@ def _cast(
         if sel.size == 0:
             continue
         xmat = d.geom_xmat[sel]  # [n, 3, 3] local-to-world
-        lp = jnp.einsum("nji,nj->in", xmat, pnt - d.geom_xpos[sel])[..., None]  # [3, n, 1]
+        lp = jnp.einsum("nji,nj->in", xmat, pnt - d.geom_xpos[sel], precision=_EXACT)[
+            ..., None
+        ]  # [3, n, 1]
         # Local directions as broadcast multiply-adds rather than a dot: XLA then fuses
         # them into the kernel's loop and never writes the [3, n, R] array to memory
         # (measured 2-3x faster per kernel than an einsum).
@@ -292,8 +298,8 @@ def _cast(
     (mesh,) = np.nonzero(keep & (types == _MESH))
     if mesh.size:
         xmat = d.geom_xmat[mesh]
-        lp = jnp.einsum("nji,nj->ni", xmat, pnt - d.geom_xpos[mesh])  # [n, 3]
-        lv = jnp.einsum("nji,jr->rni", xmat, dirs)  # [R, n, 3]
+        lp = jnp.einsum("nji,nj->ni", xmat, pnt - d.geom_xpos[mesh], precision=_EXACT)  # [n, 3]
+        lv = jnp.einsum("nji,jr->rni", xmat, dirs, precision=_EXACT)  # [R, n, 3]
         mdist, mgid = jax.vmap(lambda vec: mjx_ray._ray_mesh(m, mesh, m.geom_size[mesh], lp, vec))(
             lv
         )  # [R, 1] each
@@ -449,7 +455,7 @@ def render(
     # One one-hot matmul fetches every hit geom's attributes ([25, G] @ [G, R]); misses get
     # zeros and are overwritten by the sky below.
     onehot = (gid[None, :] == jnp.arange(m.ngeom)[:, None]).astype(jnp.float32)
-    attrs = _geom_table(m, d).T @ onehot  # [25, R]
+    attrs = jnp.matmul(_geom_table(m, d).T, onehot, precision=_EXACT)  # [25, R]
     xmat = attrs[0:9].reshape(3, 3, -1)  # [3, 3, R], local-to-world
     rel = p_world - attrs[9:12]
     # Per-ray 3x3 products written out, not as einsums: XLA would lower those to batched
@@ -469,7 +475,7 @@ def render(
         base = jnp.where(is_type[_PLANE], tiles, base)
     light = jnp.asarray(light_dir, jnp.float32)
     light = light / jnp.linalg.norm(light)
-    lambert = jnp.maximum(-(light @ normal), 0.0)  # [R]
+    lambert = jnp.maximum(-jnp.matmul(light, normal, precision=_EXACT), 0.0)  # [R]
     colour = base * (ambient + (1.0 - ambient) * lambert)
     sky = _sky(dirs)
     if fog_distance is not None:

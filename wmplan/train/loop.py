@@ -155,6 +155,7 @@ def fit(
     max_to_keep: int | None = 3,
     allow_config_diff: Iterable[str] = (),
     tensorboard: bool = True,
+    trainable: Callable[[Any], Any] | None = None,
 ) -> tuple[TrainState, list[dict[str, Any]]]:
     """Trains until `state.step == steps`, resuming from the latest checkpoint in `out`.
 
@@ -197,6 +198,8 @@ def fit(
         allow_config_diff: dotted config paths allowed to differ from the checkpoint's (e.g.
             "fit.optim.total_steps" to extend a schedule, or a logging field of `config`).
         tensorboard: also write TensorBoard events when tensorboardX is importable.
+        trainable: optional `params -> bool pytree`; leaves marked False are frozen (their
+            updates are zeroed, so weight decay cannot shrink them either).
 
     Returns:
         `(state, history)`: the state after `steps` updates and the run's records (those of
@@ -234,7 +237,7 @@ def fit(
 
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    tx = make_optimizer(optim)
+    tx = make_optimizer(optim, trainable)
     schedule = make_schedule(optim)
     init_key, state_key = jax.random.split(jax.random.key(seed))
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable
 from typing import Any, Literal
 
 import jax
@@ -134,7 +135,9 @@ def decay_mask(params: Any) -> Any:
     return jax.tree.map(lambda p: jnp.ndim(p) >= 2, params)
 
 
-def make_optimizer(cfg: OptimConfig) -> optax.GradientTransformation:
+def make_optimizer(
+    cfg: OptimConfig, trainable: Callable[[Any], Any] | None = None
+) -> optax.GradientTransformation:
     """AdamW with `make_schedule(cfg)`, decay masked to >= 2-D params, global-norm clipping.
 
     Args:
@@ -154,6 +157,13 @@ def make_optimizer(cfg: OptimConfig) -> optax.GradientTransformation:
         weight_decay=cfg.weight_decay,
         mask=decay_mask,
     )
-    if cfg.grad_clip is None:
-        return adamw
-    return optax.chain(optax.clip_by_global_norm(cfg.grad_clip), adamw)
+    tx = (
+        adamw
+        if cfg.grad_clip is None
+        else optax.chain(optax.clip_by_global_norm(cfg.grad_clip), adamw)
+    )
+    if trainable is None:
+        return tx
+    # Frozen leaves get zero updates (optax.masked alone would pass their gradients through).
+    labels = lambda params: jax.tree.map(lambda t: "train" if t else "freeze", trainable(params))  # noqa: E731
+    return optax.multi_transform({"train": tx, "freeze": optax.set_to_zero()}, labels)
