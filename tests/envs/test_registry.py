@@ -73,7 +73,8 @@ def test_bad_actions(task):
 
 def test_vmapped_batch_matches_single(task):
     env, reset, step = task
-    keys = jax.random.split(jax.random.key(3), 2)
+    # threefry explicitly: its streams do not depend on vmap (the suite's default rbg's do)
+    keys = jax.random.split(jax.random.key(3, impl="threefry2x32"), 2)
     batch = jax.jit(jax.vmap(env.reset))(keys)
     single = reset(keys[1])
     np.testing.assert_allclose(batch.obs["pose"][1], single.obs["pose"], atol=1e-5)
