@@ -272,7 +272,10 @@ class NavEnv(MjxEnv):
         """The scene of layout `layout_id` (i32 []): a pure function of (layout_seed, id)."""
         cfg = self.config
         r, t, h = cfg.arena_half, _WALL_HALF_THICKNESS, _WALL_HALF_HEIGHT
-        key = jax.random.fold_in(jax.random.key(cfg.layout_seed), layout_id)
+        # threefry whatever the process default: a layout must be the same function of
+        # (layout_seed, id) in every program, batched or not (rbg streams change under vmap).
+        base = jax.random.key(cfg.layout_seed, impl="threefry2x32")
+        key = jax.random.fold_in(base, layout_id)
         k_cross, k_door, k_keep, k_obs, k_col, k_tile = jax.random.split(key, 6)
         m = self.mj_model
         pos = jnp.asarray(m.geom_pos, jnp.float32)
