@@ -118,6 +118,11 @@ class MjxEnv(brax_base.Env):
             )
         return action
 
+    def prepare_action(self, action: Any) -> tuple[jax.Array, jax.Array]:
+        """`validate_action` then `sanitize_action`: (action f32 [A] clipped, invalid f32 [])."""
+        action = self.validate_action(action)
+        return sanitize_action(action, self.action_low, self.action_high, self.name)
+
     def _model(self, scene: Scene | None) -> mjx.Model:
         """The shared MJX model with this episode's scene fields swapped in."""
         if scene is None:
@@ -145,6 +150,18 @@ class MjxEnv(brax_base.Env):
             return mjx.step(model, d)
 
         return jax.lax.fori_loop(0, self.n_substeps, body, data)
+
+
+def positions(model: mjx.Model, data: mjx.Data) -> mjx.Data:
+    """Body, geom, site and camera poses from `qpos`, for observing a state that was set rather
+    than simulated. `mjx.kinematics` alone leaves the camera poses (`cam_xpos`, `cam_xmat`)
+    stale, hence `mjx.camlight`; it compiles in a fraction of `mjx.forward`'s time."""
+    return mjx.camlight(model, mjx.kinematics(model, data))
+
+
+def wrap_angle(a: jax.Array) -> jax.Array:
+    """Wraps angles to [-pi, pi)."""
+    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
 
 
 def scene_from_model(mj_model: mujoco.MjModel, floor_tiles: np.ndarray) -> Scene:

@@ -46,7 +46,7 @@ from lxml import etree
 from mujoco import mjx
 
 from wmplan.envs import render
-from wmplan.envs.base import MjxEnv, ScriptedPolicy, State, sanitize_action
+from wmplan.envs.base import MjxEnv, ScriptedPolicy, State, positions, wrap_angle
 
 ARM_JOINTS = (
     "arm_root", "arm_shoulder", "arm_elbow", "arm_wrist", "finger", "fingertip", "thumb",
@@ -158,11 +158,6 @@ def _mjcf(cfg: ManipulatorConfig) -> str:
     return etree.tostring(root, encoding="unicode")
 
 
-def wrap_angle(a: jax.Array) -> jax.Array:
-    """Wraps angles to [-pi, pi)."""
-    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
-
-
 class ManipulatorEnv(MjxEnv):
     """dm_control planar manipulator, bring ball (see module docstring).
 
@@ -264,7 +259,7 @@ class ManipulatorEnv(MjxEnv):
         and target (x, z) f32 [2]; everything at rest."""
         model = self.mjx_model
         qpos = self._qpos(jnp.asarray(arm, jnp.float32), jnp.asarray(ball, jnp.float32))
-        data = _positions(model, mjx.make_data(model).replace(qpos=qpos))
+        data = positions(model, mjx.make_data(model).replace(qpos=qpos))
         return self._start(data, jnp.asarray(target, jnp.float32))
 
     def _start(self, data: mjx.Data, target: jax.Array) -> State:
@@ -276,8 +271,7 @@ class ManipulatorEnv(MjxEnv):
 
     def step(self, state: State, action: jax.Array) -> State:
         """Holds ctrl `action` f32 [5] for one control step (n_substeps physics steps)."""
-        action = self.validate_action(action)
-        action, invalid = sanitize_action(action, self.action_low, self.action_high, self.name)
+        action, invalid = self.prepare_action(action)
         model = self.mjx_model
         data = self._physics_step(model, state.pipeline_state, lambda d, i: action)
         obs = self._obs(model, data)
@@ -304,7 +298,7 @@ class ManipulatorEnv(MjxEnv):
         data = state.pipeline_state.replace(
             qpos=qpos, qvel=jnp.zeros_like(state.pipeline_state.qvel)
         )
-        data = _positions(model, data)
+        data = positions(model, data)
         obs = self._obs(model, data)
         return {**obs, "proprio": obs["proprio"].at[-5:].set(0.0)}  # touch: not simulated
 
@@ -379,12 +373,6 @@ class ManipulatorEnv(MjxEnv):
 
     def exploration_policy(self) -> ScriptedPolicy:
         return ManipulatorExploration(self)
-
-
-def _positions(model: mjx.Model, data: mjx.Data) -> mjx.Data:
-    """Poses (bodies, geoms, sites, cameras) from qpos, for rendering a state that was set
-    rather than simulated; `mjx.kinematics` alone would leave the camera poses stale."""
-    return mjx.camlight(model, mjx.kinematics(model, data))
 
 
 def reach_angles(point: jax.Array, link2: float = _LINK2_PINCH) -> jax.Array:

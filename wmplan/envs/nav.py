@@ -32,7 +32,7 @@ import numpy as np
 from mujoco import mjx
 
 from wmplan.envs import render
-from wmplan.envs.base import MjxEnv, Scene, ScriptedPolicy, State, box_rbound, sanitize_action
+from wmplan.envs.base import MjxEnv, Scene, ScriptedPolicy, State, box_rbound, positions, wrap_angle
 
 # Layout ids at or above this are held out (never drawn with layout_split="train").
 HELDOUT_OFFSET = 1_000_000
@@ -194,11 +194,6 @@ def _yaw_quat(yaw: jax.Array) -> jax.Array:
     """Quaternion (w, x, y, z) of a rotation by `yaw` about z: f32 [...] -> f32 [..., 4]."""
     z = jnp.zeros_like(yaw)
     return jnp.stack([jnp.cos(yaw / 2), z, z, jnp.sin(yaw / 2)], axis=-1)
-
-
-def wrap_angle(a: jax.Array) -> jax.Array:
-    """Wraps angles to [-pi, pi)."""
-    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
 
 
 def box_clearance(points: jax.Array, centers: jax.Array, half: jax.Array, yaw: jax.Array):
@@ -410,8 +405,7 @@ class NavEnv(MjxEnv):
 
     def step(self, state: State, action: jax.Array) -> State:
         """Moves the robot by the waypoint delta `action` f32 [3] = (dx, dy, dyaw)."""
-        action = self.validate_action(action)
-        action, invalid = sanitize_action(action, self.action_low, self.action_high, self.name)
+        action, invalid = self.prepare_action(action)
         scene = state.info["scene"]
         model = self._model(scene)
         data = state.pipeline_state
@@ -477,7 +471,7 @@ class NavEnv(MjxEnv):
         scene = state.info["scene"]
         model = self._model(scene)
         data = state.pipeline_state.replace(qpos=state.info["goal"], qvel=jnp.zeros(3))
-        data = mjx.forward(model, data)  # kinematics alone would leave the camera behind
+        data = positions(model, data)
         return self._obs(model, data, scene)
 
     def _metrics(self, data: mjx.Data, goal: jax.Array, invalid: jax.Array):

@@ -47,7 +47,7 @@ import numpy as np
 from mujoco import mjx
 
 from wmplan.envs import render
-from wmplan.envs.base import MjxEnv, ScriptedPolicy, State, sanitize_action
+from wmplan.envs.base import MjxEnv, ScriptedPolicy, State, positions
 
 BLOCK_HALF = (0.05, 0.025, 0.02)  # block half-extents (m): 10 x 5 x 4 cm
 PUSHER_RADIUS = 0.02
@@ -168,18 +168,6 @@ def _mjcf(cfg: PushConfig) -> str:
 """
 
 
-def _positions(model: mjx.Model, data: mjx.Data) -> mjx.Data:
-    """Body, geom and camera poses from qpos: all an observation needs (mjx.step recomputes
-    the rest), compiled in a fraction of mjx.forward's time. `mjx.kinematics` alone leaves
-    the camera poses (`cam_xpos`, `cam_xmat`) stale, hence `mjx.camlight`."""
-    return mjx.camlight(model, mjx.kinematics(model, data))
-
-
-def wrap_angle(a: jax.Array) -> jax.Array:
-    """Wraps angles to [-pi, pi)."""
-    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
-
-
 def quat_yaw(quat: jax.Array) -> jax.Array:
     """Yaw (rotation about world z) of quaternions (w, x, y, z) f32 [..., 4] -> f32 [...]."""
     w, x, y, z = quat[..., 0], quat[..., 1], quat[..., 2], quat[..., 3]
@@ -277,7 +265,7 @@ class PushEnv(MjxEnv):
         goal = jnp.asarray(goal, jnp.float32)
         model = self.mjx_model
         data = mjx.make_data(model).replace(qpos=self._qpos(block, pusher))
-        data = _positions(model, data)
+        data = positions(model, data)
         obs = self._obs(model, data)
         metrics = self._metrics(data, goal, jnp.float32(0.0))
         info = {"goal": goal}
@@ -285,8 +273,7 @@ class PushEnv(MjxEnv):
 
     def step(self, state: State, action: jax.Array) -> State:
         """Moves the pusher by `action` f32 [2] = (dx, dy) metres over one control step."""
-        action = self.validate_action(action)
-        action, invalid = sanitize_action(action, self.action_low, self.action_high, self.name)
+        action, invalid = self.prepare_action(action)
         model = self.mjx_model
         data = state.pipeline_state
         ws = self.config.workspace
@@ -316,7 +303,7 @@ class PushEnv(MjxEnv):
         data = state.pipeline_state.replace(
             qpos=qpos, qvel=jnp.zeros_like(state.pipeline_state.qvel)
         )
-        return self._obs(model, _positions(model, data))
+        return self._obs(model, positions(model, data))
 
     # -- helpers -----------------------------------------------------------------------
     def _qpos(self, block: jax.Array, pusher: jax.Array) -> jax.Array:
