@@ -1,0 +1,53 @@
+"""CPU smoke tests of the benchmark scripts: they run at tiny sizes and report sane numbers."""
+
+import json
+
+from benchmarks import envs as env_bench
+from benchmarks import tokenizers as tok_bench
+
+
+def test_env_benchmark_smoke(tmp_path):
+    out = tmp_path / "envs.json"
+    report = env_bench.main(
+        [
+            "--tasks",
+            "nav",
+            "--batch",
+            "2",
+            "--steps",
+            "1",
+            "--repeats",
+            "1",
+            "--image-size",
+            "16",
+            "--out",
+            str(out),
+        ]
+    )
+    (r,) = report["results"]
+    assert r["physics"]["physics_steps_per_s"] == r["physics"]["control_steps_per_s"] * 10
+    assert r["env"]["env_steps_per_s"] > 0 and r["render"]["frames_per_s"] > 0
+    assert json.loads(out.read_text())["device"] == report["device"]
+
+
+def test_tokenizer_benchmark_smoke(tmp_path):
+    report = tok_bench.main(
+        [
+            "--preset",
+            "tiny",
+            "--tokens",
+            "8",
+            "--encode-batch",
+            "2",
+            "--steps",
+            "2",
+            "--repeats",
+            "1",
+            "--out",
+            str(tmp_path / "t.json"),
+        ]
+    )
+    kinds = [(r["kind"], r["num_tokens"]) for r in report["results"]]
+    assert kinds == [("target", 64), ("compact", 8)]
+    assert all(r["encode"]["images_per_s"] > 0 for r in report["results"])
+    assert report["results"][1]["decode"]["steps"] == 2
