@@ -79,18 +79,7 @@ def bench_task(task: str, batch: int, steps: int, repeats: int, image_size: int)
     @jax.jit
     def render_only(states):
         # Re-render the reset observations: the renderer alone, no physics.
-        def one(state):
-            return (
-                env._obs(
-                    env._model(state.info.get("scene")),
-                    state.pipeline_state,
-                    state.info.get("scene"),
-                )["image"]
-                if hasattr(env, "_obs")
-                else None
-            )
-
-        return jax.vmap(one)(states)
+        return jax.vmap(env.observe)(states)["image"]
 
     out = {
         "task": task,
@@ -118,16 +107,15 @@ def bench_task(task: str, batch: int, steps: int, repeats: int, image_size: int)
         "max_s": max(t),
         "env_steps_per_s": batch * steps / med,
     }
-    if hasattr(env, "_obs"):
-        c, t = _time(render_only, states, repeats=repeats)
-        med = statistics.median(t)
-        out["render"] = {
-            "compile_s": c,
-            "median_s": med,
-            "min_s": min(t),
-            "max_s": max(t),
-            "frames_per_s": batch / med,
-        }
+    c, t = _time(render_only, states, repeats=repeats)
+    med = statistics.median(t)
+    out["render"] = {
+        "compile_s": c,
+        "median_s": med,
+        "min_s": min(t),
+        "max_s": max(t),
+        "frames_per_s": batch / med,
+    }
     return out
 
 

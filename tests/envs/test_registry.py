@@ -79,3 +79,11 @@ def test_vmapped_batch_matches_single(task):
     single = reset(keys[1])
     np.testing.assert_allclose(batch.obs["pose"][1], single.obs["pose"], atol=1e-5)
     assert batch.obs["image"].shape == (2, _SIZE, _SIZE, 3)
+
+
+def test_observe_rerenders_the_state(task):
+    env, reset, _ = task
+    state = reset(jax.random.key(5))
+    again = jax.jit(env.observe)(state)
+    assert set(again) == set(state.obs)
+    np.testing.assert_array_equal(again["image"], state.obs["image"])

@@ -99,6 +99,10 @@ class MjxEnv(brax_base.Env):
     def action_high(self) -> np.ndarray:
         """f32 [A] upper action bound."""
 
+    @abc.abstractmethod
+    def observe(self, state: State) -> dict[str, jax.Array]:
+        """The observation of `state` rendered afresh (no physics step)."""
+
     def observation_spec(self) -> dict[str, jax.ShapeDtypeStruct]:
         """Shapes and dtypes of one (unbatched) observation, without running the env."""
         state = jax.eval_shape(self.reset, jax.random.key(0))

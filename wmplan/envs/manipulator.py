@@ -287,6 +287,9 @@ class ManipulatorEnv(MjxEnv):
         fingers = _GOAL_FINGERS
         return jnp.array([root, 0.0, elbow, 0.0, fingers, 0.0, fingers, 0.0])
 
+    def observe(self, state: State) -> dict[str, jax.Array]:
+        return self._obs(self.mjx_model, state.pipeline_state)
+
     def goal_obs(self, state: State) -> dict[str, jax.Array]:
         """The observation of the goal configuration: the ball at the target
         `state.info['goal']`, held in the hand (`goal_arm`), at rest. The goal image is fixed

@@ -466,6 +466,10 @@ class NavEnv(MjxEnv):
             body_exclude=self._robot_body if ego else -1,
         )
 
+    def observe(self, state: State) -> dict[str, jax.Array]:
+        scene = state.info["scene"]
+        return self._obs(self._model(scene), state.pipeline_state, scene)
+
     def goal_obs(self, state: State) -> dict[str, jax.Array]:
         """The observation the robot would have at its goal pose `state.info['goal']`."""
         scene = state.info["scene"]

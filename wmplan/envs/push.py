@@ -291,6 +291,9 @@ class PushEnv(MjxEnv):
             pipeline_state=data, obs=obs, reward=-metrics["block_goal_dist"], metrics=metrics
         )
 
+    def observe(self, state: State) -> dict[str, jax.Array]:
+        return self._obs(self.mjx_model, state.pipeline_state)
+
     def goal_obs(self, state: State) -> dict[str, jax.Array]:
         """The observation of the goal configuration: the block at `state.info['goal']`
         (resting on the table, at rest) and the pusher parked at `config.park_xy`.
