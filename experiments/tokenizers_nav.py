@@ -54,25 +54,55 @@ def main(argv=None) -> int:
     train_data = out / "data" / "nav_train"
     eval_data = out / "data" / "nav_heldout"
     print(f"== collecting nav frames at {size}x{size}", flush=True)
-    collect("nav", episodes=args.episodes, steps=args.steps_per_episode, out=str(train_data),
-            seed=args.seed, episodes_per_shard=min(512, args.episodes), env_overrides=env)
-    collect("nav", episodes=64, steps=16, out=str(eval_data), seed=args.seed + 1,
-            episodes_per_shard=64, env_overrides={**env, "layout_split": "heldout"})
+    collect(
+        "nav",
+        episodes=args.episodes,
+        steps=args.steps_per_episode,
+        out=str(train_data),
+        seed=args.seed,
+        episodes_per_shard=min(512, args.episodes),
+        env_overrides=env,
+    )
+    collect(
+        "nav",
+        episodes=64,
+        steps=16,
+        out=str(eval_data),
+        seed=args.seed + 1,
+        episodes_per_shard=64,
+        env_overrides={**env, "layout_split": "heldout"},
+    )
 
-    common = dict(preset=args.preset, batch_size=args.batch_size, lr=args.lr, seed=args.seed,
-                  log_every=100, ckpt_every=500)
+    common = dict(
+        preset=args.preset,
+        batch_size=args.batch_size,
+        lr=args.lr,
+        seed=args.seed,
+        log_every=100,
+        ckpt_every=500,
+    )
     print("== training the target tokenizer", flush=True)
     target_dir = out / "target"
-    train_tokenizer(str(train_data), str(target_dir),
-                    TokenizerRun(kind="target", steps=args.target_steps, **common))
+    train_tokenizer(
+        str(train_data),
+        str(target_dir),
+        TokenizerRun(kind="target", steps=args.target_steps, **common),
+    )
     runs = [str(target_dir)]
     for n in args.tokens:
         print(f"== training CompACT with {n} tokens", flush=True)
         run_dir = out / f"compact{n}"
-        train_tokenizer(str(train_data), str(run_dir),
-                        TokenizerRun(kind="compact", steps=args.compact_steps,
-                                     overrides=(("num_tokens", n),),
-                                     target_run=str(target_dir), **common))
+        train_tokenizer(
+            str(train_data),
+            str(run_dir),
+            TokenizerRun(
+                kind="compact",
+                steps=args.compact_steps,
+                overrides=(("num_tokens", n),),
+                target_run=str(target_dir),
+                **common,
+            ),
+        )
         runs.append(str(run_dir))
     print("== evaluating on held-out layouts", flush=True)
     report = evaluate_tokenizers(runs, str(eval_data), str(out / "eval"), num_frames=256)
