@@ -16,12 +16,8 @@ Usage (CPU here, GPU through the device tool):
 from __future__ import annotations
 
 import argparse
-import datetime
-import json
 import os
 import platform
-import statistics
-import time
 
 from wmplan import runtime  # noqa: E402
 
@@ -30,19 +26,8 @@ runtime.configure()
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
+from benchmarks.common import report_header, time_fn, write_report  # noqa: E402
 from wmplan.envs import registry  # noqa: E402
-
-
-def _time(fn, *args, repeats: int):
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    compile_s = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return compile_s, times
 
 
 def bench_task(task: str, batch: int, steps: int, repeats: int, image_size: int) -> dict:
@@ -88,34 +73,14 @@ def bench_task(task: str, batch: int, steps: int, repeats: int, image_size: int)
         "image_size": image_size,
         "n_substeps": env.n_substeps,
     }
-    c, t = _time(physics, states, repeats=repeats)
-    med = statistics.median(t)
-    out["physics"] = {
-        "compile_s": c,
-        "median_s": med,
-        "min_s": min(t),
-        "max_s": max(t),
-        "control_steps_per_s": batch * steps / med,
-        "physics_steps_per_s": batch * steps * env.n_substeps / med,
-    }
-    c, t = _time(env_steps, states, actions, repeats=repeats)
-    med = statistics.median(t)
-    out["env"] = {
-        "compile_s": c,
-        "median_s": med,
-        "min_s": min(t),
-        "max_s": max(t),
-        "env_steps_per_s": batch * steps / med,
-    }
-    c, t = _time(render_only, states, repeats=repeats)
-    med = statistics.median(t)
-    out["render"] = {
-        "compile_s": c,
-        "median_s": med,
-        "min_s": min(t),
-        "max_s": max(t),
-        "frames_per_s": batch / med,
-    }
+    out["physics"] = time_fn(physics, states, repeats=repeats)
+    med = out["physics"]["median_s"]
+    out["physics"]["control_steps_per_s"] = batch * steps / med
+    out["physics"]["physics_steps_per_s"] = batch * steps * env.n_substeps / med
+    out["env"] = time_fn(env_steps, states, actions, repeats=repeats)
+    out["env"]["env_steps_per_s"] = batch * steps / out["env"]["median_s"]
+    out["render"] = time_fn(render_only, states, repeats=repeats)
+    out["render"]["frames_per_s"] = batch / out["render"]["median_s"]
     return out
 
 
@@ -128,16 +93,13 @@ def main(argv=None):
     p.add_argument("--image-size", type=int, default=64)
     p.add_argument("--out", default=None, help="write JSON here")
     args = p.parse_args(argv)
-    dev = jax.devices()[0]
     report = {
-        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "device": dev.device_kind,
-        "platform": dev.platform,
-        "jax": jax.__version__,
+        **report_header(),
         "host": platform.node(),
         "cpu_count": os.cpu_count(),
         "results": [],
     }
+    dev = jax.devices()[0]
     print(f"device: {dev.device_kind} ({dev.platform}), jax {jax.__version__}")
     hdr = (
         f"{'task':8s} {'B':>5s} {'physics ctrl/s':>15s} {'physics steps/s':>16s} "
@@ -155,12 +117,7 @@ def main(argv=None):
                 f"{r['env']['env_steps_per_s']:12,.0f} {r['env']['compile_s']:10.1f}",
                 flush=True,
             )
-    if args.out:
-        tmp = args.out + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(report, f, indent=1)
-        os.replace(tmp, args.out)
-        print("wrote", args.out)
+    write_report(report, args.out)
     return report
 
 

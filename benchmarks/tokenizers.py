@@ -15,11 +15,6 @@ Weights are random (speed does not depend on them), so no trained run is needed.
 from __future__ import annotations
 
 import argparse
-import datetime
-import json
-import os
-import statistics
-import time
 
 from wmplan import runtime
 
@@ -28,19 +23,8 @@ runtime.configure()
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
+from benchmarks.common import report_header, time_fn, write_report  # noqa: E402
 from wmplan.tokenizers import registry  # noqa: E402
-
-
-def _time(fn, *args, repeats):
-    t0 = time.perf_counter()
-    jax.block_until_ready(fn(*args))
-    compile_s = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
-    return compile_s, statistics.median(times), min(times), max(times)
 
 
 def bench(kind: str, preset: str, tokens: int | None, encode_batch: int, steps: int, repeats: int):
@@ -51,35 +35,22 @@ def bench(kind: str, preset: str, tokens: int | None, encode_batch: int, steps: 
     images = jax.random.randint(key, (encode_batch, size, size, 3), 0, 256).astype(jnp.uint8)
     params = jax.jit(tok.init)(key, images[:1])
     encode = jax.jit(tok.encode)
-    c, med, lo, hi = _time(encode, params, images, repeats=repeats)
+    enc = time_fn(encode, params, images, repeats=repeats)
+    enc.update(batch=encode_batch, images_per_s=encode_batch / enc["median_s"])
     out = {
         "kind": kind,
         "preset": preset,
         "num_tokens": tok.num_tokens,
         "image_size": size,
-        "encode": {
-            "batch": encode_batch,
-            "compile_s": c,
-            "median_s": med,
-            "min_s": lo,
-            "max_s": hi,
-            "images_per_s": encode_batch / med,
-        },
+        "encode": enc,
     }
     one = encode(params, images[:1])
     if kind == "compact":
         decode = jax.jit(lambda p, t, k: tok.decode(p, t, k, steps=steps))
     else:
         decode = jax.jit(tok.decode)
-    c, med, lo, hi = _time(decode, params, one, key, repeats=repeats)
-    out["decode"] = {
-        "batch": 1,
-        "steps": steps if kind == "compact" else None,
-        "compile_s": c,
-        "median_s": med,
-        "min_s": lo,
-        "max_s": hi,
-    }
+    out["decode"] = time_fn(decode, params, one, key, repeats=repeats)
+    out["decode"].update(batch=1, steps=steps if kind == "compact" else None)
     return out
 
 
@@ -92,14 +63,8 @@ def main(argv=None):
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
+    report = {**report_header(), "results": []}
     dev = jax.devices()[0]
-    report = {
-        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "device": dev.device_kind,
-        "platform": dev.platform,
-        "jax": jax.__version__,
-        "results": [],
-    }
     print(f"device: {dev.device_kind}, jax {jax.__version__}, preset {args.preset}")
     print(
         f"{'tokenizer':12s} {'tokens':>6s} {'encode img/s':>13s} {'decode ms':>10s} "
@@ -115,12 +80,7 @@ def main(argv=None):
             f"{r['encode']['compile_s'] + r['decode']['compile_s']:10.1f}",
             flush=True,
         )
-    if args.out:
-        tmp = args.out + ".tmp"
-        with open(tmp, "w") as f:
-            json.dump(report, f, indent=1)
-        os.replace(tmp, args.out)
-        print("wrote", args.out)
+    write_report(report, args.out)
     return report
 
 
