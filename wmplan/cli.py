@@ -132,6 +132,53 @@ def _cmd_eval_tokenizer(args) -> int:
     return 0
 
 
+def _cmd_train_world_model(args) -> int:
+    from wmplan.train.world_model import WorldModelRun, train_world_model
+
+    overrides = _parse_overrides(args.set)
+    run = WorldModelRun(
+        kind=args.kind,
+        preset=args.preset,
+        overrides=tuple(sorted(overrides.items())),
+        batch_size=args.batch_size,
+        steps=args.steps,
+        lr=args.lr,
+        frame_skip=args.frame_skip,
+        seed=args.seed,
+        log_every=args.log_every,
+        ckpt_every=args.ckpt_every,
+    )
+    _, _, history = train_world_model(
+        args.tokenizer, args.data, args.out, run, progress=not args.no_progress
+    )
+    last = history[-1] if history else {}
+    shown = {k: round(v, 4) for k, v in last.items() if isinstance(v, float)}
+    print(f"trained {args.kind} world model to step {last.get('step')}: {shown}")
+    return 0
+
+
+def _cmd_eval_world_model(args) -> int:
+    from wmplan.eval.world_model import evaluate_world_models
+
+    report = evaluate_world_models(
+        args.runs,
+        args.data,
+        args.out,
+        horizon=args.horizon,
+        num_windows=args.windows,
+        decode_steps=args.steps,
+    )
+    print(f"{'kind':6s} {'tokens':>6s} {'1-step acc':>10s} {'1-step dist':>11s}  rollout PSNR/step")
+    for m in report["results"]:
+        curve = " ".join(f"{x:5.1f}" for x in m["rollout_psnr"])
+        print(
+            f"{m['kind']:6s} {m['num_tokens']:6d} {m['one_step_token_accuracy']:10.3f} "
+            f"{m['one_step_code_distance']:11.3f}  {curve}"
+        )
+    print("wrote", pathlib.Path(args.out) / "world_model_eval.json")
+    return 0
+
+
 def _cmd_quickstart(args) -> int:
     from wmplan.data.collect import collect
     from wmplan.data.loader import WindowLoader
@@ -238,6 +285,29 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--no-progress", action="store_true")
     t.set_defaults(fn=_cmd_train_tokenizer)
 
+    w = tsub.add_parser("world-model", help="train a nav (CDiT) or manip (block-causal) model")
+    w.add_argument("--kind", required=True, choices=["nav", "manip"])
+    w.add_argument("--tokenizer", required=True, help="run directory of a trained tokenizer")
+    w.add_argument("--data", required=True, help="dataset directory (encoded to tokens once)")
+    w.add_argument("--out", required=True, help="run directory (resumes if it exists)")
+    w.add_argument("--preset", default="small", choices=["tiny", "small", "paper"])
+    w.add_argument("--steps", type=int, default=10_000)
+    w.add_argument("--batch-size", type=int, default=64)
+    w.add_argument("--lr", type=float, default=1e-4)
+    w.add_argument("--frame-skip", type=int, default=1)
+    w.add_argument("--seed", type=int, default=0)
+    w.add_argument("--log-every", type=int, default=100)
+    w.add_argument("--ckpt-every", type=int, default=1000)
+    w.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a world-model config field, e.g. --set depth=4",
+    )
+    w.add_argument("--no-progress", action="store_true")
+    w.set_defaults(fn=_cmd_train_world_model)
+
     s = sub.add_parser("eval", help="evaluate trained models")
     esub = s.add_subparsers(dest="what", required=True)
     e = esub.add_parser("tokenizer", help="PSNR/SSIM, token accuracy, codebook use, speed")
@@ -247,6 +317,14 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--frames", type=int, default=256)
     e.add_argument("--steps", type=int, default=None, help="compact decoding steps")
     e.set_defaults(fn=_cmd_eval_tokenizer)
+    e = esub.add_parser("world-model", help="token accuracy, code distance, rollout PSNR")
+    e.add_argument("runs", nargs="+", help="world-model run directories")
+    e.add_argument("--data", required=True, help="held-out dataset directory")
+    e.add_argument("--out", required=True, help="folder for the JSON and the rollout strip")
+    e.add_argument("--horizon", type=int, default=8, help="rollout steps")
+    e.add_argument("--windows", type=int, default=64, help="held-out windows")
+    e.add_argument("--steps", type=int, default=None, help="compact decoding steps")
+    e.set_defaults(fn=_cmd_eval_world_model)
 
     s = sub.add_parser("quickstart", help="the embedded default job (CPU-friendly sizes)")
     s.add_argument("--out", default="runs/quickstart")

@@ -120,7 +120,11 @@ def test_a_few_adam_steps_reduce_the_loss(setup):
     for _ in range(20):
         compact, opt_state, metrics = step(compact, opt_state, params["target"])
         first = metrics if first is None else first
-    np.testing.assert_allclose(first["loss"], np.log(1000.0), rtol=1e-3)  # zero-init head
+    # zero-init head: uniform over the 1000 target ids
+    np.testing.assert_allclose(first["cross_entropy"], np.log(1000.0), rtol=1e-3)
+    usage_term = tok.config.usage_weight * (1.0 - first["level_usage"])
+    np.testing.assert_allclose(first["loss"], first["cross_entropy"] + usage_term, rtol=1e-6)
+    assert 0.0 < float(first["level_usage"]) <= 1.0
     assert float(metrics["loss"]) < 0.7 * float(first["loss"])
     assert float(metrics["accuracy"]) > float(first["accuracy"])
     assert 0.0 < float(metrics["mask_ratio"]) <= 1.0

@@ -226,3 +226,18 @@ def test_numpy_int_levels_accepted_and_shape_checks():
         q.quantize(jnp.zeros((3, 4)))
     with pytest.raises(ValueError, match="codes"):
         q.codes_to_indices(jnp.zeros((3,)))
+
+
+def test_usage_entropy_separates_spread_from_collapsed_latents():
+    fsq = FSQ((8, 5))
+    spread = jax.random.normal(jax.random.key(0), (512, 4, 2)) * 2.0  # [B, N, D]
+    collapsed = jnp.zeros((512, 4, 2)) + 0.3
+    high = float(fsq.usage_entropy(spread))
+    low = float(fsq.usage_entropy(collapsed))
+    assert 0.8 < high <= 1.0
+    assert 0.0 <= low < 0.65  # soft assignment: one level plus its neighbours' tails
+    assert high > low + 0.25
+    sharp = float(fsq.usage_entropy(collapsed, temperature=0.05))
+    assert sharp < 0.05  # a near-hard assignment of a constant batch uses one level
+    grad = jax.grad(lambda z: fsq.usage_entropy(z))(collapsed + 0.01 * spread)
+    assert float(jnp.abs(grad).sum()) > 0  # differentiable: it can push an encoder apart

@@ -66,6 +66,11 @@ class CompactConfig:
       mask_ratio_cond: condition adaLN on the mask ratio (else a constant vector).
       qk_norm: RMS q/k norm in the MM-DiT attention (SD3).
       p_uncond: condition-dropout probability in training (classifier-free guidance).
+      usage_weight: weight of the anti-collapse term ``1 - FSQ.usage_entropy(latents)``
+        added to the loss. Not in the paper, whose resampler reads frozen DINOv3 features:
+        with a ViT trained from scratch the encoder collapses to (nearly) constant tokens
+        early in training unless every token position is pushed to spread the batch over
+        the FSQ levels (docs/tokenizers.md). 0 disables it (the `paper` preset).
       mask_method: MaskGIT schedule for training ratios and decoding.
       decode_steps, temperature, choice_temperature, guidance: inference defaults (paper: 16
         steps; guidance None = conditional pass only, equivalent to scale 1).
@@ -88,6 +93,7 @@ class CompactConfig:
     mask_ratio_cond: bool = True
     qk_norm: bool = True
     p_uncond: float = 0.1
+    usage_weight: float = 0.1
     mask_method: str = "cosine"
     decode_steps: int = 16
     temperature: float = 1.0
@@ -121,6 +127,8 @@ class CompactConfig:
             dim, heads = getattr(self, f"{prefix}_dim"), getattr(self, f"{prefix}_heads")
             if dim % heads:
                 raise ValueError(f"CompactConfig.{prefix}_dim={dim} must be divisible by {heads}")
+        if not self.usage_weight >= 0.0:
+            raise ValueError(f"CompactConfig.usage_weight must be >= 0; got {self.usage_weight}")
         if not 0.0 <= self.p_uncond <= 1.0:
             raise ValueError(f"CompactConfig.p_uncond must be in [0, 1]; got {self.p_uncond}")
         maskgit.mask_schedule(0.0, self.mask_method)  # validates the name
@@ -166,7 +174,7 @@ def preset(name: str) -> CompactConfig:
             frozen=True,
         )  # fmt: skip
         return CompactConfig(
-            target=target_lib.preset("paper"), encoder=vit, num_tokens=16,
+            target=target_lib.preset("paper"), encoder=vit, num_tokens=16, usage_weight=0.0,
             **_sizes((5, 768, 3072, 8), (16, 1024, 4096, 8)),
         )  # fmt: skip
     raise ValueError(f"unknown compact tokenizer preset {name!r}; expected one of {PRESETS}")
@@ -452,7 +460,8 @@ class CompactTokenizer:
           key: PRNG key (mask ratios, masks, condition dropout).
 
         Returns:
-          (loss f32 scalar, metrics of f32 scalars: loss, accuracy (masked target tokens),
+          (loss f32 scalar = cross_entropy + usage_weight * (1 - level_usage), metrics of f32
+          scalars: loss, cross_entropy, level_usage, accuracy (masked target tokens),
           mask_ratio, uncond_fraction, codebook_used_fraction, codebook_perplexity of the
           batch's compact tokens).
         """
@@ -469,16 +478,23 @@ class CompactTokenizer:
         else:
             targets = self.target_tokens(params, images)
         k_ratio, k_mask, k_drop = jax.random.split(key, 3)
-        codes = self.encode_codes(params, images)
+        latents = self.encoder.apply(
+            {"params": params["compact"]["encoder"]}, images.astype(jnp.float32) / 255.0
+        )  # f32 [B, N, D]
+        codes = self.fsq.quantize(latents)
         ratio = maskgit.sample_mask_ratio(k_ratio, (b,), self.config.mask_method)
         mask = maskgit.random_mask(k_mask, (b, self.num_target_tokens), ratio)
         inputs = maskgit.apply_mask(targets, mask, self.mask_id)
         drop = jax.random.bernoulli(k_drop, self.config.p_uncond, (b,))
         logits = self.target_logits(params, codes, inputs, drop)
-        loss, accuracy = maskgit.masked_cross_entropy(logits, targets, mask)
+        ce, accuracy = maskgit.masked_cross_entropy(logits, targets, mask)
+        level_usage = self.fsq.usage_entropy(latents)
+        loss = ce + self.config.usage_weight * (1.0 - level_usage)
         usage = codebook_usage(self.fsq.codes_to_indices(codes), self.vocab_size)
         metrics = {
             "loss": loss,
+            "cross_entropy": ce,
+            "level_usage": level_usage,
             "accuracy": accuracy,
             "mask_ratio": jnp.mean(mask.astype(jnp.float32)),
             "uncond_fraction": jnp.mean(drop.astype(jnp.float32)),

@@ -193,6 +193,35 @@ class FSQ:
         """
         return _round_ste(self.bound(z)) / self._half_width
 
+    def usage_entropy(self, z: jax.Array, *, temperature: float = 1.0) -> jax.Array:
+        """Per-position batch usage of the FSQ levels, a differentiable anti-collapse measure.
+
+        Each bounded latent gets a soft assignment over its channel's L levels,
+        ``p = softmax(-(bound(z) - level)^2 / temperature)``; averaging p over the batch
+        axis gives, for every token position and channel, how the batch spreads over the
+        levels. The result is the mean over positions and channels of that distribution's
+        entropy divided by log L: 1 when every level is used equally often at every
+        position, 0 when the whole batch maps to one level (a collapsed encoder).
+
+        Args:
+          z: f32 [B, ..., D] unbounded latents (axis 0 is the batch).
+          temperature: softness of the assignment in squared level units.
+
+        Returns:
+          f32 [] in [0, 1].
+        """
+        z = jnp.asarray(z)
+        _check_last_axis("z", z, self.num_channels, "one value per FSQ channel")
+        bounded = self.bound(z)  # f32 [B, ..., D] in level units
+        ratios = []
+        for d, levels in enumerate(self.levels):
+            centers = jnp.arange(levels, dtype=jnp.float32) - levels // 2  # f32 [L]
+            logits = -jnp.square(bounded[..., d, None] - centers) / temperature  # [B, ..., L]
+            marginal = jnp.mean(jax.nn.softmax(logits, axis=-1), axis=0)  # f32 [..., L]
+            entropy = -jnp.sum(marginal * jnp.log(marginal + 1e-9), axis=-1)
+            ratios.append(jnp.mean(entropy) / np.log(levels))
+        return jnp.mean(jnp.stack(ratios))
+
     def codes_to_indices(self, codes: jax.Array) -> jax.Array:
         """Map grid codes to their codebook indices (mixed radix).
 

@@ -10,6 +10,8 @@ Pieces:
 * Inference: `decode`, a `lax.fori_loop` over `DecodeState` that calls an injected
   ``tokens_to_logits(tokens int32 [B, N]) -> f32 [B, N, V]`` (as maskgit's
   ``libml/parallel_decode.py``); `mask_counts` is the per-step unmasking plan it follows.
+  An optional ``sample_fn`` replaces the categorical sampler, for heads whose output is not
+  one V-way softmax (e.g. the navigation world model's factorised per-FSQ-channel head).
 * `cfg_logits`: classifier-free guidance on logits.
 """
 
@@ -18,6 +20,7 @@ from __future__ import annotations
 import math
 import numbers
 from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -26,6 +29,8 @@ from flax import struct
 SCHEDULES: tuple[str, ...] = ("cosine", "linear", "sqrt", "square")
 
 TokensToLogits = Callable[[jax.Array], jax.Array]  # int32 [B, N] -> f32 [B, N, V]
+# (key, tokens_to_logits output, temperature f32 [B]) -> (sampled int32 [B, N], logp f32 [B, N])
+SampleFn = Callable[[jax.Array, Any, jax.Array], tuple[jax.Array, jax.Array]]
 
 
 # -- schedules ------------------------------------------------------------------------------
@@ -232,6 +237,7 @@ def decode(
     method: str = "cosine",
     choice_temperature: float | jax.Array = 4.5,
     return_state: bool = False,
+    sample_fn: SampleFn | None = None,
 ) -> jax.Array | tuple[jax.Array, DecodeState]:
     """Confidence-based parallel decoding (MaskGIT Sec. 3.2).
 
@@ -262,6 +268,12 @@ def decode(
       choice_temperature: scale of the Gumbel noise on confidences, f32 scalar or [B]
         (traced; MaskGIT's default 4.5).
       return_state: also return the final `DecodeState` (static).
+      sample_fn: optional custom sampler (static callable), ``sample_fn(key, out,
+        temperature f32 [B]) -> (sampled int32 [B, N], logp f32 [B, N])``, where ``out`` is
+        whatever `tokens_to_logits` returns (any pytree), ``sampled`` are draws at that
+        temperature and ``logp`` their untempered log-probabilities (the confidence before
+        the annealed Gumbel noise). It must never return `mask_id`. None (default) is the
+        categorical sampler described above, with `tokens_to_logits` returning [B, N, V].
 
     Returns:
       tokens int32 [B, N]; with return_state, (tokens, final DecodeState).
@@ -296,7 +308,8 @@ def decode(
     # One key per step, split once: every threefry call site costs compile time on CPU.
     step_keys = jax.random.split(key, num_steps)
 
-    def body(step: jax.Array, state: DecodeState) -> DecodeState:
+    def categorical(step: jax.Array, state: DecodeState, unknown: jax.Array):
+        """-> sampled i32 [B, N] (known tokens kept), logp f32 [B, N], noise f32 [B, N]."""
         logits = jnp.asarray(tokens_to_logits(state.tokens)).astype(jnp.float32)
         if logits.ndim != 3 or logits.shape[:2] != (batch, num_tokens):
             raise ValueError(
@@ -306,7 +319,6 @@ def decode(
         vocab = logits.shape[-1]
         if 0 <= mask_id < vocab:
             logits = logits.at[..., mask_id].set(-jnp.inf)
-        unknown = state.tokens == mask_id  # bool [B, N]
 
         # Channels [0, V) perturb the logits for sampling; channel V perturbs the confidence.
         gumbel = _flat_random(jax.random.gumbel, step_keys[step], (batch, num_tokens, vocab + 1))
@@ -316,9 +328,28 @@ def decode(
         logp = jax.nn.log_softmax(logits, axis=-1)
         safe = jnp.clip(sampled, 0, vocab - 1)  # known ids may lie outside [0, V)
         logp = jnp.take_along_axis(logp, safe[..., None], axis=-1)[..., 0]  # f32 [B, N]
+        return sampled, logp, gumbel[..., vocab]
+
+    def custom(step: jax.Array, state: DecodeState, unknown: jax.Array):
+        """The same triple from `sample_fn`, with its own key for the confidence noise."""
+        key_sample, key_noise = jax.random.split(step_keys[step])
+        sampled, logp = sample_fn(key_sample, tokens_to_logits(state.tokens), temperature)
+        if jnp.shape(sampled) != (batch, num_tokens) or jnp.shape(logp) != (batch, num_tokens):
+            raise ValueError(
+                f"sample_fn must return (sampled, logp) of shape [B, N] = [{batch}, "
+                f"{num_tokens}]; got {jnp.shape(sampled)} and {jnp.shape(logp)}"
+            )
+        sampled = jnp.where(unknown, jnp.asarray(sampled).astype(jnp.int32), state.tokens)
+        noise = _flat_random(jax.random.gumbel, key_noise, (batch, num_tokens))
+        return sampled, jnp.asarray(logp).astype(jnp.float32), noise
+
+    def body(step: jax.Array, state: DecodeState) -> DecodeState:
+        unknown = state.tokens == mask_id  # bool [B, N]
+        sample = categorical if sample_fn is None else custom
+        sampled, logp, noise = sample(step, state, unknown)  # i32, f32, f32 [B, N]
         ratio = (step.astype(jnp.float32) + 1.0) / num_steps
         noise_scale = choice_temperature * (1.0 - ratio)  # f32 [B]
-        confidence = logp + noise_scale[:, None] * gumbel[..., vocab]
+        confidence = logp + noise_scale[:, None] * noise
         # A NaN (all-(-inf) logits row) must not sort above the known tokens' +inf.
         confidence = jnp.where(jnp.isnan(confidence), -jnp.inf, confidence)
         confidence = jnp.where(unknown, confidence, jnp.inf)

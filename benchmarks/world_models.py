@@ -1,0 +1,110 @@
+"""World-model speed: one unmasking step and a full H-step rollout (CompACT Sec. G sizes).
+
+For the nav (CDiT) and manip (block-causal) models at each preset, tokens per frame and
+batch, it times (compile excluded and reported separately; medians over `--repeats`):
+
+* `step1`: one world-model step with a single unmasking iteration (`step(..., steps=1)`):
+  one forward pass over the frame's tokens plus the history encoding and sampling;
+* `rollout`: predicting `--horizon` frames with the model's default unmasking steps.
+
+Token counts 8/16 use the compact vocabulary (FSQ 8,8,8,5,5,5 = 64,000 ids); 64/256 the
+target tokenizer's (8,5,5,5 = 1,000 ids), as in the papers' comparison. Each entry also
+records XLA's FLOP count of the compiled call, so the achieved FLOP/s can be set against the
+device's peak. Weights are random (speed does not depend on them).
+
+    python -m benchmarks.world_models --presets small paper --out benchmarks/results/wm.json
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from wmplan import runtime
+
+runtime.configure()
+
+import jax  # noqa: E402
+
+from benchmarks.common import report_header, time_fn, write_report  # noqa: E402
+from wmplan.world_models import registry  # noqa: E402
+
+COMPACT = {"vocab_size": 64000, "levels": (8, 8, 8, 5, 5, 5)}
+TARGET = {"vocab_size": 1000, "levels": (8, 5, 5, 5)}
+
+
+def _flops(fn, *args) -> float | None:
+    try:
+        cost = fn.lower(*args).compile().cost_analysis()
+        cost = cost[0] if isinstance(cost, list | tuple) else cost
+        return float(cost.get("flops")) if cost and "flops" in cost else None
+    except Exception:  # cost analysis is optional on some backends
+        return None
+
+
+def bench(kind: str, preset: str, tokens: int, batch: int, horizon: int, repeats: int) -> dict:
+    vocab = dict(COMPACT if tokens <= 16 else TARGET)
+    if kind == "manip":
+        vocab.pop("levels")
+    wm = registry.make_world_model(kind, preset, num_tokens=tokens, **vocab)
+    key = jax.random.key(0)
+    params = jax.jit(wm.init)(key)
+    tau, a = wm.context, wm.action_dim
+    history = jax.random.randint(key, (batch, tau, tokens), 0, wm.vocab_size)
+    actions = jax.random.uniform(key, (batch, horizon, a), minval=-0.3, maxval=0.3)
+    step1 = jax.jit(lambda p, h, u, k: wm.step(p, h, u, k, steps=1))
+    rollout = jax.jit(wm.rollout)
+    out = {
+        "kind": kind,
+        "preset": preset,
+        "num_tokens": tokens,
+        "vocab_size": wm.vocab_size,
+        "batch": batch,
+        "horizon": horizon,
+        "decode_steps": int(wm.config.decode_steps),
+        "params": int(sum(x.size for x in jax.tree.leaves(params))),
+    }
+    out["step1"] = time_fn(step1, params, history, actions[:, 0], key, repeats=repeats)
+    out["step1"]["flops"] = _flops(step1, params, history, actions[:, 0], key)
+    out["rollout"] = time_fn(rollout, params, history, actions, key, repeats=repeats)
+    out["rollout"]["flops"] = _flops(rollout, params, history, actions, key)
+    for name in ("step1", "rollout"):
+        f = out[name]["flops"]
+        out[name]["tflops_per_s"] = f / out[name]["median_s"] / 1e12 if f else None
+    return out
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--kinds", nargs="+", default=["nav", "manip"])
+    p.add_argument("--presets", nargs="+", default=["small"])
+    p.add_argument("--tokens", nargs="+", type=int, default=[8, 16, 64, 256])
+    p.add_argument("--batches", nargs="+", type=int, default=[1, 240])
+    p.add_argument("--horizon", type=int, default=8)
+    p.add_argument("--repeats", type=int, default=20)
+    p.add_argument("--out", default=None)
+    args = p.parse_args(argv)
+    report = {**report_header(), "results": []}
+    print(f"device: {report['device']}, jax {report['jax']}")
+    print(f"{'kind':5s} {'preset':6s} {'tok':>4s} {'batch':>5s} {'step1 ms':>9s} "
+          f"{'rollout ms':>10s} {'TFLOP/s':>8s} {'compile s':>9s}")  # fmt: skip
+    for kind in args.kinds:
+        for preset in args.presets:
+            for tokens in args.tokens:
+                for batch in args.batches:
+                    r = bench(kind, preset, tokens, batch, args.horizon, args.repeats)
+                    report["results"].append(r)
+                    tf = r["rollout"]["tflops_per_s"]
+                    print(
+                        f"{kind:5s} {preset:6s} {tokens:4d} {batch:5d} "
+                        f"{r['step1']['median_s'] * 1e3:9.2f} "
+                        f"{r['rollout']['median_s'] * 1e3:10.2f} "
+                        f"{tf if tf is not None else float('nan'):8.1f} "
+                        f"{r['rollout']['compile_s']:9.1f}",
+                        flush=True,
+                    )
+                    write_report(report, args.out)  # partial results survive a timeout
+    return report
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,238 @@
+"""Training a latent world model on pre-encoded tokens (CompACT Sec. G, Tab. 6).
+
+`train_world_model(tokenizer_run, data, out, run)`:
+
+1. encodes every frame of `data` with the trained tokenizer once (`wmplan.data.tokens`,
+   cached on disk beside the tokenizer run);
+2. builds the world model matched to the tokenizer (token count, vocabulary, FSQ levels) and
+   to the dataset's action size (`world_models.registry.for_tokenizer`);
+3. trains it with `wmplan.train.loop.fit` (AdamW, cosine schedule with warmup, gradient
+   clipping, orbax checkpoints, exact resume, JSONL metrics, a progress bar) on token windows
+   served by the `WindowLoader`: nav windows are τ history frames + 1 next frame with the
+   action between the last two; manip windows are τ context frames + H future frames with
+   the H actions that lead to them.
+
+Batches are a pure function of (seed, step): step s is batch `s mod E` of epoch `s // E`
+(E batches per epoch), so a resumed run sees exactly the batches an uninterrupted one would.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+from typing import Any
+
+import jax
+import numpy as np
+
+from wmplan.data.format import Dataset
+from wmplan.data.loader import WindowLoader
+from wmplan.data.tokens import TOKENS_KEY, encode_dataset
+from wmplan.train.checkpoint import CheckpointManager
+from wmplan.train.loop import fit
+from wmplan.train.optim import OptimConfig, make_optimizer
+from wmplan.train.state import TrainState
+from wmplan.train.tokenizer import load_tokenizer
+from wmplan.world_models import registry as wm_registry
+
+
+@dataclasses.dataclass(frozen=True)
+class WorldModelRun:
+    """What `train_world_model` needs besides the data (saved into the run's config.json).
+
+    Defaults follow CompACT Tab. 6: AdamW lr 1e-4, betas (0.9, 0.999), weight decay 0.01.
+    """
+
+    kind: str  # "nav" | "manip"
+    preset: str = "small"
+    overrides: tuple = ()  # ((field, value), ...) applied to the preset
+    batch_size: int = 64
+    steps: int = 10_000
+    lr: float = 1e-4
+    warmup_steps: int = 500
+    weight_decay: float = 0.01
+    grad_clip: float = 1.0
+    frame_skip: int = 1
+    seed: int = 0
+    log_every: int = 100
+    ckpt_every: int = 1000
+
+    def validate(self) -> None:
+        if self.kind not in wm_registry.ALL_WORLD_MODELS:
+            raise ValueError(
+                f"kind must be one of {list(wm_registry.ALL_WORLD_MODELS)}, got {self.kind!r}"
+            )
+        if self.preset not in wm_registry.PRESETS:
+            raise ValueError(
+                f"preset must be one of {list(wm_registry.PRESETS)}, got {self.preset!r}"
+            )
+        for name in ("batch_size", "steps", "log_every", "ckpt_every", "frame_skip"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be > 0, got {self.lr}")
+
+
+def _optim(run: WorldModelRun) -> OptimConfig:
+    return OptimConfig(
+        lr=run.lr,
+        weight_decay=run.weight_decay,
+        grad_clip=run.grad_clip,
+        warmup_steps=min(run.warmup_steps, run.steps // 10 + 1),
+        total_steps=run.steps,
+    )
+
+
+def horizon_of(wm: Any) -> int:
+    """Future frames per training window: 1 for nav, the trained horizon H for manip."""
+    return int(getattr(wm.config, "horizon", 1))
+
+
+def to_batch(wm: Any, window: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """A loader window (tokens i32 [B, τ + H, N], action f32 [B, τ + H - 1, A]) -> the model's
+    batch: nav {"history", "action", "next"}; manip {"context", "actions", "future"}."""
+    tokens, actions = window[TOKENS_KEY], window["action"]
+    tau = wm.context
+    if horizon_of(wm) == 1 and not hasattr(wm.config, "horizon"):
+        return {
+            "history": tokens[:, :tau],  # i32 [B, τ, N]
+            "action": actions[:, tau - 1],  # f32 [B, A]: from frame t to t + 1
+            "next": tokens[:, tau],  # i32 [B, N]
+        }
+    return {
+        "context": tokens[:, :tau],  # i32 [B, τ, N]
+        "actions": actions[:, tau - 1 :],  # f32 [B, H, A]
+        "future": tokens[:, tau:],  # i32 [B, H, N]
+    }
+
+
+class _Batches:
+    """`batches(step)` over a WindowLoader: epoch `step // E`, batch `step % E` of it."""
+
+    def __init__(self, loader: WindowLoader, wm: Any):
+        self.loader, self.wm = loader, wm
+        self._epoch, self._next, self._it = None, 0, None
+
+    def __call__(self, step: int) -> dict[str, np.ndarray]:
+        epoch, index = divmod(step, self.loader.batches_per_epoch)
+        if epoch != self._epoch or index != self._next:
+            self._epoch, self._next, self._it = epoch, 0, iter(self.loader.epoch(epoch))
+        while self._next < index:  # only on resume: skip the batches already trained on
+            next(self._it)
+            self._next += 1
+        window = next(self._it)
+        self._next += 1
+        return to_batch(self.wm, window)
+
+
+def make_from_config(config: dict[str, Any], tokenizer: Any, action_dim: int):
+    spec = config["world_model"]
+    return wm_registry.for_tokenizer(
+        spec["kind"], spec["preset"], tokenizer, action_dim, **dict(spec["overrides"])
+    )
+
+
+def load_world_model(run_dir: str | pathlib.Path):
+    """Rebuilds a trained world model: `(world_model, params, tokenizer, tokenizer_params)`.
+
+    Raises:
+      FileNotFoundError: no config.json / checkpoint in `run_dir`.
+      ValueError: `run_dir` is not a world-model run.
+    """
+    run_dir = pathlib.Path(run_dir)
+    if not (run_dir / "config.json").is_file():
+        raise FileNotFoundError(f"run_dir: no config.json in {run_dir} (not a world-model run)")
+    config = json.loads((run_dir / "config.json").read_text())
+    if "world_model" not in config:
+        raise ValueError(f"run_dir: {run_dir} is not a world-model run (no 'world_model' config)")
+    tok, tok_params = load_tokenizer(config["tokenizer_run"])
+    wm = make_from_config(config, tok, config["data"]["action_dim"])
+    optim = OptimConfig(**config["fit"]["optim"])
+    tx = make_optimizer(optim)
+    k1, k2 = jax.random.split(jax.random.key(0))
+    abstract = jax.eval_shape(
+        lambda a, b: TrainState.create(wm.init(a), tx, b, ema=optim.ema_decay is not None), k1, k2
+    )
+    with CheckpointManager(run_dir / "checkpoints", create=False) as ckpt:
+        state = ckpt.restore(abstract)
+    params = state.ema_params if state.ema_params is not None else state.params
+    return wm, params, tok, tok_params
+
+
+def train_world_model(
+    tokenizer_run: str,
+    data: str,
+    out: str,
+    run: WorldModelRun,
+    *,
+    tokens_dir: str | None = None,
+    progress: bool = True,
+    stop_at: int | None = None,
+):
+    """Trains a world model on the tokens of `data`; resumes from `out` if present.
+
+    Args:
+      tokenizer_run: a trained tokenizer run directory.
+      data: a frame dataset (images + actions).
+      out: the run directory.
+      run: the hyperparameters.
+      tokens_dir: where the token cache lives (default: inside the tokenizer run).
+      progress: show tqdm bars.
+      stop_at: pause after that many steps (a checkpoint is written); a later call without it
+        continues exactly.
+
+    Returns:
+      `(world_model, params, history)`.
+    """
+    run.validate()
+    tok, tok_params = load_tokenizer(tokenizer_run)
+    source = Dataset(data)
+    action_dim = len(source.metadata["action_low"])
+    wm = wm_registry.for_tokenizer(run.kind, run.preset, tok, action_dim, **dict(run.overrides))
+    tokens = encode_dataset(source, tokenizer_run, tokens_dir, tokenizer=(tok, tok_params))
+    loader = WindowLoader(
+        tokens,
+        context=wm.context,
+        horizon=horizon_of(wm),
+        batch_size=run.batch_size,
+        seed=run.seed,
+        keys=(TOKENS_KEY,),
+        frame_skip=run.frame_skip,
+    )
+    config = {
+        "world_model": {
+            "kind": run.kind,
+            "preset": run.preset,
+            "overrides": [list(kv) for kv in run.overrides],
+        },
+        "tokenizer_run": str(tokenizer_run),
+        "data": {
+            "path": str(data),
+            "tokens": str(tokens.path),
+            "action_dim": action_dim,
+            "windows": loader.num_windows,
+        },
+        "run": {
+            k: v
+            for k, v in dataclasses.asdict(run).items()
+            if k not in ("kind", "preset", "overrides")
+        },
+    }
+    _, history = fit(
+        init_fn=wm.init,
+        loss_fn=wm.loss,
+        batches=_Batches(loader, wm),
+        optim=_optim(run),
+        steps=run.steps if stop_at is None else min(stop_at, run.steps),
+        out=out,
+        config=config,
+        seed=run.seed,
+        log_every=run.log_every,
+        ckpt_every=run.ckpt_every,
+        progress=progress,
+        allow_config_diff=("run.log_every",),
+    )
+    wm, params, _, _ = load_world_model(out)
+    return wm, params, history

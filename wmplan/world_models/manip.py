@@ -1,0 +1,590 @@
+"""Manipulation world model: block-causal parallel prediction of future token frames
+(CompACT Sec. G.2, Fig. 5, Tab. 6).
+
+One transformer runs over the interleaved sequence
+
+    [z_{t-tau+1}, ..., z_t, a_t, M(z_{t+1}), a_{t+1}, M(z_{t+2}), ..., a_{t+H-1}, M(z_{t+H})]
+
+of L = tau N + H (N + 1) tokens: tau = 2 context frames of N tokens, then per future frame one
+action token (the action through a linear layer) followed by the frame's N tokens, masked
+(id V) where unknown. Every token gets a token embedding (V + 1 ids, shared by context and
+future frames) or the action embedding, plus learned embeddings of its frame index (an action
+token takes the index of the frame it predicts), of its token index within the frame (actions
+have their own slot N) and of its type (context / action / future).
+
+Attention is block-causal (`block_causal_mask`): context tokens see the context; action
+a_{t+i-1} sees everything before it and itself; the tokens of frame t+i see everything up to and
+including their own frame (bidirectional within it) and a_{t+i-1}, nothing later. The output at
+action token a_{t+i-1} conditions frame t+i's prediction head (adaLN shift/scale of the frame's
+normalised token features, then a linear layer to V logits), so all H frames are predicted in
+parallel, and the logits of frame t+i depend only on the context, a_t..a_{t+i-1} and frames
+t+1..t+i.
+
+Because the layout puts everything a frame may see before the next action token, the sequence
+for horizon h is a prefix of the one for horizon H (and the mask for h the top-left block of
+the mask for H): the model runs at any 1 <= h <= `horizon` with the same weights and gives, for
+the first h frames, the logits it gives at the full horizon. Beyond `horizon` `predict` slides
+a window (see there).
+
+Training (Sec. G.2, "Training and inference"; MaskGIT): a mask ratio from the cosine schedule,
+cross-entropy on the masked future tokens; the context is never masked. Inference: MaskGIT's
+confidence-based unmasking over all H N future tokens at once (`maskgit.decode`; the paper uses
+100 steps for 14 frames of 16 tokens).
+
+Tab. 6 (manipulation): depth 16, width 1024, MLP 4096, 16 heads, "270M" parameters; with
+V = 64,000 our untied input embedding and output head add 2 x 65.5M to the 201M of the blocks
+(the paper's count suggests it ties or omits one of them; not stated).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import numbers
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from wmplan.nn.layers import AdaLNModulation, TransformerBlock, modulate
+from wmplan.world_models import maskgit
+
+PRESETS = ("tiny", "small", "paper")
+_DTYPES = ("float32", "bfloat16")
+_init = nn.initializers.normal(stddev=0.02)
+
+# Token types of the interleaved sequence (rows of the type embedding).
+CONTEXT, ACTION, FUTURE = 0, 1, 2
+
+
+@dataclasses.dataclass(frozen=True)
+class ManipConfig:
+    """Hyperparameters of the block-causal manipulation world model (Tab. 6 for `paper`).
+
+    Attributes:
+      num_tokens: N tokens per frame (CompACT: 8 or 16).
+      vocab_size: V token ids per position (CompACT's FSQ (8, 8, 8, 5, 5, 5): 64,000); the
+        mask id is V.
+      context: tau context frames (paper 2).
+      horizon: H, the most future frames predicted in one pass; the trained maximum (paper 14).
+      action_dim: A (the `push` env: 2; `manipulator`: 5; RoboNet: 5).
+      depth, dim, mlp_dim, heads: transformer blocks, width, MLP width, attention heads.
+      decode_steps: MaskGIT steps of `predict` per window of up to H frames (paper 100).
+      mask_method: MaskGIT schedule for training ratios and decoding.
+      mask_per_frame: draw one training mask ratio per future frame (True) rather than one per
+        example over all H N future tokens (see `ManipWorldModel.loss`).
+      temperature, choice_temperature: sampling defaults of `predict` (traced).
+      dtype: compute dtype of the transformer ("float32" | "bfloat16"); logits are float32.
+    """
+
+    num_tokens: int = 16
+    vocab_size: int = 64_000
+    context: int = 2
+    horizon: int = 14
+    action_dim: int = 2
+    depth: int = 6
+    dim: int = 384
+    mlp_dim: int = 1536
+    heads: int = 6
+    decode_steps: int = 32
+    mask_method: str = "cosine"
+    mask_per_frame: bool = True
+    temperature: float = 1.0
+    choice_temperature: float = 4.5
+    dtype: str = "float32"
+
+    def __post_init__(self):
+        ints = (
+            "num_tokens", "vocab_size", "context", "horizon", "action_dim", "depth", "dim",
+            "mlp_dim", "heads", "decode_steps",
+        )  # fmt: skip
+        for name in ints:
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+                raise ValueError(f"ManipConfig.{name} must be a positive int; got {value!r}")
+        if self.dim % self.heads:
+            raise ValueError(
+                f"ManipConfig.dim={self.dim} must be divisible by ManipConfig.heads={self.heads}"
+            )
+        if self.mask_method not in maskgit.SCHEDULES:
+            raise ValueError(
+                f"ManipConfig.mask_method must be one of {maskgit.SCHEDULES}; "
+                f"got {self.mask_method!r}"
+            )
+        if not isinstance(self.mask_per_frame, bool):
+            raise ValueError(
+                f"ManipConfig.mask_per_frame must be a bool; got {self.mask_per_frame!r}"
+            )
+        for name in ("temperature", "choice_temperature"):
+            value = getattr(self, name)
+            if not isinstance(value, numbers.Real) or not value >= 0:
+                raise ValueError(f"ManipConfig.{name} must be a real >= 0; got {value!r}")
+        if self.dtype not in _DTYPES:
+            raise ValueError(f"ManipConfig.dtype must be one of {_DTYPES}; got {self.dtype!r}")
+
+
+def preset(name: str) -> ManipConfig:
+    """`tiny` (CPU tests: depth 2, width 64, H 4, N 8 like the tiny CompACT), `small` (one GPU,
+    minutes: depth 6, width 384, H 14, N 16), `paper` (Tab. 6: depth 16, width 1024, MLP 4096,
+    16 heads, H 14, 100 decoding steps). All use V = 64,000 and A = 2 (`push`); match them to
+    the tokenizer and env with `dataclasses.replace`."""
+    if name == "tiny":
+        return ManipConfig(
+            num_tokens=8, horizon=4, depth=2, dim=64, mlp_dim=128, heads=4, decode_steps=4
+        )
+    if name == "small":
+        return ManipConfig(depth=6, dim=384, mlp_dim=1536, heads=6, decode_steps=32)
+    if name == "paper":
+        return ManipConfig(depth=16, dim=1024, mlp_dim=4096, heads=16, decode_steps=100)
+    raise ValueError(f"unknown manipulation world model preset {name!r}; expected one of {PRESETS}")
+
+
+# -- sequence layout ---------------------------------------------------------------------------
+
+
+def sequence_length(context: int, horizon: int, num_tokens: int) -> int:
+    """L = tau N + H (N + 1): context frames, then one action token + N tokens per frame."""
+    return context * num_tokens + horizon * (num_tokens + 1)
+
+
+def _levels(context: int, horizon: int, num_tokens: int) -> np.ndarray:
+    """Causal level of each position, int [L]: context 0, action a_{t+i-1} 2i - 1, frame
+    t+i 2i (i = 1..H). A query may attend to a key iff level(key) <= level(query)."""
+    frame = np.repeat(2 * np.arange(1, horizon + 1), num_tokens + 1)  # [H (N + 1)]
+    frame[:: num_tokens + 1] -= 1  # the action token leading each frame block
+    return np.concatenate([np.zeros(context * num_tokens, np.int64), frame])
+
+
+def block_causal_mask(context: int, horizon: int, num_tokens: int) -> np.ndarray:
+    """Block-causal attention mask of the interleaved sequence (CompACT Sec. G.2, Fig. 5).
+
+    Args:
+      context: tau context frames.
+      horizon: H future frames.
+      num_tokens: N tokens per frame.
+
+    Returns:
+      bool [L, L], L = `sequence_length(context, horizon, num_tokens)`; True where query row
+      may attend to key column: context tokens see the context; action a_{t+i-1} sees the
+      context, frames < t+i, actions up to itself; frame t+i sees everything up to and
+      including its own frame (so also a_{t+i-1}). The mask for h < H is the top-left
+      [L_h, L_h] block of the mask for H.
+    """
+    level = _levels(context, horizon, num_tokens)
+    return level[None, :] <= level[:, None]
+
+
+def _position_ids(context: int, horizon: int, num_tokens: int) -> tuple[np.ndarray, ...]:
+    """(frame index, token index, type) of each position, int32 [L] each.
+
+    Frames are numbered 0..tau-1 (context) and tau..tau+H-1 (future); an action token takes the
+    index of the frame it predicts and token index N.
+    """
+    n = num_tokens
+    ctx_frame = np.repeat(np.arange(context), n)
+    ctx_token = np.tile(np.arange(n), context)
+    fut_frame = np.repeat(context + np.arange(horizon), n + 1)
+    fut_token = np.tile(np.concatenate([[n], np.arange(n)]), horizon)
+    fut_type = np.tile(np.array([ACTION] + [FUTURE] * n), horizon)
+    frame = np.concatenate([ctx_frame, fut_frame])
+    token = np.concatenate([ctx_token, fut_token])
+    kind = np.concatenate([np.full(context * n, CONTEXT), fut_type])
+    return tuple(a.astype(np.int32) for a in (frame, token, kind))
+
+
+# -- module ------------------------------------------------------------------------------------
+
+
+class BlockCausalTransformer(nn.Module):
+    """(context i32 [B, tau, N], actions f32 [B, h, A], future i32 [B, h, N]) -> logits
+    f32 [B, h, N, V] for any 1 <= h <= max_horizon (the sequence, mask and position ids are
+    built for h, a prefix of the max_horizon layout)."""
+
+    num_tokens: int
+    vocab_size: int
+    context: int
+    max_horizon: int
+    dim: int
+    depth: int
+    num_heads: int
+    mlp_dim: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, context: jax.Array, actions: jax.Array, future: jax.Array) -> jax.Array:
+        b, h, n = future.shape
+        tau, c = self.context, self.dim
+        embed = nn.Embed(
+            self.vocab_size + 1, c, embedding_init=_init, dtype=self.dtype, name="token_embed"
+        )
+        ctx = embed(context.reshape(b, tau * n))  # [B, tau N, C]
+        act = nn.Dense(c, dtype=self.dtype, name="action_embed")(actions.astype(self.dtype))
+        fut = embed(future)  # [B, h, N, C]
+        blocks = jnp.concatenate([act[:, :, None], fut], axis=2)  # [B, h, N + 1, C]
+        x = jnp.concatenate([ctx, blocks.reshape(b, h * (n + 1), c)], axis=1)  # [B, L, C]
+
+        frame_ids, token_ids, type_ids = _position_ids(tau, h, n)  # static int32 [L]
+        tables = {
+            "frame_pos": tau + self.max_horizon,
+            "token_pos": n + 1,
+            "type_embed": 3,
+        }
+        for (name, rows), ids in zip(tables.items(), (frame_ids, token_ids, type_ids), strict=True):
+            table = self.param(name, _init, (rows, c), jnp.float32)
+            x = x + table[ids].astype(self.dtype)[None]
+
+        mask = jnp.asarray(block_causal_mask(tau, h, n))  # bool [L, L]
+        for i in range(self.depth):
+            x = TransformerBlock(self.num_heads, self.mlp_dim, dtype=self.dtype, name=f"block_{i}")(
+                x, mask
+            )
+        x = nn.LayerNorm(dtype=self.dtype, name="norm_out")(x)
+
+        body = x[:, tau * n :].reshape(b * h, n + 1, c)
+        cond, feats = body[:, 0], body[:, 1:]  # [B h, C] action outputs, [B h, N, C] frames
+        shift, scale = AdaLNModulation(2, c, self.dtype, name="head_mod")(cond)
+        feats = nn.LayerNorm(use_scale=False, use_bias=False, dtype=self.dtype, name="head_norm")(
+            feats
+        )
+        logits = nn.Dense(self.vocab_size, dtype=self.dtype, name="head")(
+            modulate(feats, shift, scale)
+        )
+        return logits.reshape(b, h, n, self.vocab_size).astype(jnp.float32)
+
+
+# -- validation --------------------------------------------------------------------------------
+
+
+def _is_concrete(x: Any) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def _check_ids(name: str, x: jax.Array, high: int) -> None:
+    """Ids must lie in [0, high) (checked only on concrete arrays; traced ones pass)."""
+    if _is_concrete(x) and x.size:
+        host = np.asarray(x)  # concrete: check on the host, also when called inside a trace
+        lo, hi = int(host.min()), int(host.max())
+        if lo < 0 or hi >= high:
+            raise ValueError(f"{name} ids must lie in [0, {high}); got values in [{lo}, {hi}]")
+
+
+def _tokens(name: str, x: Any, num_tokens: int, high: int) -> jax.Array:
+    """int [B, T, N] -> int32, validated (rank, N, dtype, id range)."""
+    x = jnp.asarray(x)
+    if x.ndim != 3 or x.shape[-1] != num_tokens or not jnp.issubdtype(x.dtype, jnp.integer):
+        raise ValueError(
+            f"{name} must be an integer array [B, T, N={num_tokens}]; got {x.dtype} {x.shape}"
+        )
+    _check_ids(name, x, high)
+    return x.astype(jnp.int32)
+
+
+class ManipWorldModel:
+    """Block-causal manipulation world model with the common world-model interface.
+
+    Usage::
+
+        wm = ManipWorldModel(preset("small"))
+        params = wm.init(key)
+        loss, metrics = wm.loss(params, batch, key)                          # under jax.jit
+        predict = jax.jit(wm.predict, static_argnames=("steps",))
+        future = predict(params, context, actions, key)                       # i32 [B, H, N]
+
+    Shapes: B batch, tau = `context`, N = `num_tokens`, H future frames, A = `action_dim`,
+    V = `vocab_size`. No method jits; callers do.
+    """
+
+    def __init__(self, config: ManipConfig):
+        self.config = config
+        self.net = BlockCausalTransformer(
+            num_tokens=config.num_tokens,
+            vocab_size=config.vocab_size,
+            context=config.context,
+            max_horizon=config.horizon,
+            dim=config.dim,
+            depth=config.depth,
+            num_heads=config.heads,
+            mlp_dim=config.mlp_dim,
+            dtype=jnp.dtype(config.dtype),
+        )
+
+    # -- static facts --------------------------------------------------------------------
+    @property
+    def num_tokens(self) -> int:
+        """N tokens per frame."""
+        return self.config.num_tokens
+
+    @property
+    def vocab_size(self) -> int:
+        """V token ids per position."""
+        return self.config.vocab_size
+
+    @property
+    def mask_id(self) -> int:
+        """Id of a masked (unknown) future token: V."""
+        return self.config.vocab_size
+
+    @property
+    def context(self) -> int:
+        """tau context frames."""
+        return self.config.context
+
+    @property
+    def horizon(self) -> int:
+        """Most future frames per transformer pass (the trained maximum)."""
+        return self.config.horizon
+
+    @property
+    def action_dim(self) -> int:
+        """A action channels."""
+        return self.config.action_dim
+
+    # -- validation ------------------------------------------------------------------------
+    def _context(self, name: str, x: Any) -> jax.Array:
+        """int [B, T >= tau, N] -> the last tau frames, int32 [B, tau, N]."""
+        x = _tokens(name, x, self.num_tokens, self.vocab_size)
+        if x.shape[1] < self.context:
+            raise ValueError(
+                f"{name} must hold at least tau={self.context} frames [B, T>={self.context}, "
+                f"N={self.num_tokens}]; got {x.shape}"
+            )
+        return x[:, -self.context :]
+
+    def _actions(self, name: str, x: Any, batch: int, max_horizon: int | None) -> jax.Array:
+        """float [B, H, A] -> f32, validated (rank, batch, A, 1 <= H <= max_horizon)."""
+        x = jnp.asarray(x)
+        if x.ndim != 3 or x.shape[0] != batch or x.shape[-1] != self.action_dim or not x.shape[1]:
+            raise ValueError(
+                f"{name} must have shape [B={batch}, H>=1, A={self.action_dim}]; got {x.shape}"
+            )
+        if max_horizon is not None and x.shape[1] > max_horizon:
+            raise ValueError(
+                f"{name} has H={x.shape[1]} frames; one pass takes at most horizon="
+                f"{max_horizon} (use predict for longer rollouts)"
+            )
+        return x.astype(jnp.float32)
+
+    def _future(self, name: str, x: Any, actions: jax.Array, high: int) -> jax.Array:
+        x = _tokens(name, x, self.num_tokens, high)
+        if x.shape[:2] != actions.shape[:2]:
+            raise ValueError(
+                f"{name} must have shape [B, H, N] = {(*actions.shape[:2], self.num_tokens)} "
+                f"matching the actions; got {x.shape}"
+            )
+        return x
+
+    # -- params --------------------------------------------------------------------------
+    def init(self, key: jax.Array) -> dict[str, Any]:
+        """Params of the transformer (shapes do not depend on the batch or horizon used)."""
+        n = self.num_tokens
+        context = jnp.zeros((1, self.context, n), jnp.int32)
+        actions = jnp.zeros((1, 1, self.action_dim), jnp.float32)
+        future = jnp.full((1, 1, n), self.mask_id, jnp.int32)
+        return self.net.init(key, context, actions, future)["params"]
+
+    # -- model ---------------------------------------------------------------------------
+    def logits(
+        self,
+        params: dict[str, Any],
+        context: jax.Array,
+        actions: jax.Array,
+        future_tokens: jax.Array,
+    ) -> jax.Array:
+        """One block-causal pass.
+
+        Args:
+          params: from `init`.
+          context: int [B, T >= tau, N] known frames z_{..t}; the last tau are used.
+          actions: f32 [B, H, A] a_t..a_{t+H-1}, 1 <= H <= `horizon`.
+          future_tokens: int [B, H, N] z_{t+1..t+H}, `mask_id` where unknown.
+
+        Returns:
+          f32 [B, H, N, V]; frame i's logits depend only on the context, actions[:, :i+1] and
+          future_tokens[:, :i+1].
+        """
+        context = self._context("context", context)
+        actions = self._actions("actions", actions, context.shape[0], self.horizon)
+        future = self._future("future_tokens", future_tokens, actions, self.vocab_size + 1)
+        return self.net.apply({"params": params}, context, actions, future)
+
+    def loss(
+        self, params: dict[str, Any], batch: dict[str, jax.Array], key: jax.Array
+    ) -> tuple[jax.Array, dict[str, jax.Array]]:
+        """MaskGIT loss on the future frames (CompACT Sec. G.2, "Training and inference").
+
+        With `config.mask_per_frame` (default) each future frame of each example draws its own
+        ratio from the schedule (and masks at least one token); otherwise one ratio per example
+        is applied to all H N future tokens. Per frame is the default because inference
+        unmasks the most confident tokens first, and the block-causal model is most confident
+        about the earliest frames, so decoding passes through states where early frames are
+        nearly clean and later ones mostly masked; independent per-frame ratios train on such
+        states (the "diffusion forcing" reading of Sec. G.2: frames with fewer masked tokens
+        act as cleaner conditioning), while a single ratio gives every frame about the same
+        masked fraction. The context is never masked.
+
+        Args:
+          params: from `init`.
+          batch: ``{"context": int [B, tau, N], "actions": f32 [B, H, A], "future": int
+            [B, H, N]}`` with ids in [0, V) and 1 <= H <= `horizon`.
+          key: PRNG key (ratios and masks).
+
+        Returns:
+          (loss f32 [], metrics {"loss", "accuracy" (masked future tokens), "mask_ratio"}).
+        """
+        for field in ("context", "actions", "future"):
+            if field not in batch:
+                raise ValueError(
+                    f"batch must have keys 'context', 'actions', 'future'; no {field!r}"
+                )
+        context = self._context("batch['context']", batch["context"])
+        actions = self._actions(
+            "batch['actions']", batch["actions"], context.shape[0], self.horizon
+        )
+        future = self._future("batch['future']", batch["future"], actions, self.vocab_size)
+        b, h, n = future.shape
+        k_ratio, k_mask = jax.random.split(key)
+        method = self.config.mask_method
+        if self.config.mask_per_frame:
+            ratio = maskgit.sample_mask_ratio(k_ratio, (b, h), method)  # f32 [B, H]
+            mask = maskgit.random_mask(k_mask, (b, h, n), ratio)  # bool [B, H, N]
+        else:
+            ratio = maskgit.sample_mask_ratio(k_ratio, (b,), method)  # f32 [B]
+            mask = maskgit.random_mask(k_mask, (b, h * n), ratio).reshape(b, h, n)
+        inputs = maskgit.apply_mask(future, mask, self.mask_id)
+        logits = self.net.apply({"params": params}, context, actions, inputs)
+        loss, accuracy = maskgit.masked_cross_entropy(logits, future, mask)
+        metrics = {
+            "loss": loss,
+            "accuracy": accuracy,
+            "mask_ratio": jnp.mean(mask.astype(jnp.float32)),
+        }
+        return loss, metrics
+
+    # -- inference -----------------------------------------------------------------------
+    def _decode_window(self, params, context, actions, key, steps, temperature):
+        """MaskGIT decoding of h <= horizon frames at once: i32 [B, h, N]."""
+        b, h, _ = actions.shape
+        n, v = self.num_tokens, self.vocab_size
+
+        def tokens_to_logits(tokens):  # i32 [B, h N] -> f32 [B, h N, V]
+            future = tokens.reshape(b, h, n)
+            return self.net.apply({"params": params}, context, actions, future).reshape(b, h * n, v)
+
+        init = jnp.full((b, h * n), self.mask_id, jnp.int32)
+        tokens = maskgit.decode(
+            key,
+            tokens_to_logits,
+            init,
+            mask_id=self.mask_id,
+            num_steps=steps,
+            temperature=temperature,
+            method=self.config.mask_method,
+            choice_temperature=self.config.choice_temperature,
+        )
+        return tokens.reshape(b, h, n)
+
+    def predict(
+        self,
+        params: dict[str, Any],
+        context: jax.Array,
+        actions: jax.Array,
+        key: jax.Array,
+        *,
+        steps: int | None = None,
+        temperature: float | jax.Array | None = None,
+    ) -> jax.Array:
+        """Future tokens z_{t+1..t+H} given the context and H actions, for any H >= 1.
+
+        H <= `horizon`: one window: all H N future tokens start masked and are unmasked
+        together by `maskgit.decode` (`steps` iterations, `key`).
+
+        H > `horizon` (sliding window): H = K horizon + R. Window k = 0..K-1 predicts frames
+        k horizon + 1 .. (k + 1) horizon from actions[:, k horizon : (k + 1) horizon] with
+        the last tau frames of [context, frames predicted so far] as its context (frame
+        indices restart at 0 for each window), decoded with `steps` iterations and key
+        ``split(key, K + (R > 0))[k]``; the K full windows run under one `lax.scan`, and a
+        final window of R frames (same rule, the last key) follows when R > 0. So
+        ``predict(..., H=2 horizon)`` equals chaining two calls by hand with those keys.
+
+        Args:
+          params: from `init`.
+          context: int [B, T >= tau, N]; the last tau frames are used.
+          actions: f32 [B, H, A].
+          key: PRNG key.
+          steps: MaskGIT steps per window (static; default `config.decode_steps`).
+          temperature: sampling temperature, scalar or [B] (traced; 0 = greedy; default
+            `config.temperature`).
+
+        Returns:
+          i32 [B, H, N] in [0, V).
+        """
+        return self._predict(params, context, actions, key, steps, temperature, "context")
+
+    def _predict(self, params, context, actions, key, steps, temperature, context_name):
+        """`predict`, with the name the context argument has in the caller's signature."""
+        steps = self.config.decode_steps if steps is None else steps
+        if isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or steps < 1:
+            raise ValueError(f"steps must be a static int >= 1; got {steps!r}")
+        temperature = self.config.temperature if temperature is None else temperature
+        context = self._context(context_name, context)
+        actions = self._actions("actions", actions, context.shape[0], None)
+        b, h, a = actions.shape
+        w, tau = self.horizon, self.context
+        if h <= w:
+            return self._decode_window(params, context, actions, key, steps, temperature)
+
+        full, rest = divmod(h, w)
+        keys = jax.random.split(key, full + (rest > 0))
+
+        def window(ctx, inputs):  # ctx i32 [B, tau, N]; actions f32 [B, w, A]
+            acts, k = inputs
+            frames = self._decode_window(params, ctx, acts, k, steps, temperature)
+            ctx = jnp.concatenate([ctx, frames], axis=1)[:, -tau:]
+            return ctx, frames
+
+        chunks = jnp.moveaxis(actions[:, : full * w].reshape(b, full, w, a), 1, 0)
+        ctx, frames = jax.lax.scan(window, context, (chunks, keys[:full]))  # [K, B, w, N]
+        out = jnp.moveaxis(frames, 0, 1).reshape(b, full * w, self.num_tokens)
+        if rest:
+            _, last = window(ctx, (actions[:, full * w :], keys[full]))
+            out = jnp.concatenate([out, last], axis=1)
+        return out
+
+    def rollout(
+        self,
+        params: dict[str, Any],
+        history: jax.Array,
+        actions: jax.Array,
+        key: jax.Array,
+        *,
+        steps: int | None = None,
+        temperature: float | jax.Array | None = None,
+    ) -> jax.Array:
+        """`predict` under the world-model interface name: history int [B, T >= tau, N],
+        actions f32 [B, H, A] -> i32 [B, H, N] (the planner's rollout_fn, as for nav)."""
+        return self._predict(params, history, actions, key, steps, temperature, "history")
+
+    def step(
+        self,
+        params: dict[str, Any],
+        history: jax.Array,
+        action: jax.Array,
+        key: jax.Array,
+        *,
+        steps: int | None = None,
+        temperature: float | jax.Array | None = None,
+    ) -> jax.Array:
+        """One frame: history int [B, T >= tau, N], action f32 [B, A] -> i32 [B, N]
+        (= `rollout` with H = 1 and the same key)."""
+        action = jnp.asarray(action)
+        if action.ndim != 2 or action.shape[-1] != self.action_dim:
+            raise ValueError(f"action must have shape [B, A={self.action_dim}]; got {action.shape}")
+        out = self._predict(params, history, action[:, None], key, steps, temperature, "history")
+        return out[:, 0]
+
+
+def num_params(params: Any) -> int:
+    """Number of scalars in a params tree."""
+    return sum(math.prod(x.shape) for x in jax.tree_util.tree_leaves(params))

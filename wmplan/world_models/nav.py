@@ -1,0 +1,784 @@
+"""Navigation world model: an action-conditioned masked-token CDiT over compact tokens
+(CompACT Sec. G.1, Fig. 4, Tab. 6; architecture after NWM's CDiT, Bar et al. 2025).
+
+Predicts the next frame's N tokens z_{t+1} from a history window z_{t-tau+1..t} (tau = 4
+frames of N tokens) and the action a_t = (dx, dy, dyaw):
+
+  history i32 [B, tau, N] --(history mask M: some tokens -> mask id V)--> embed over V + 1 ids
+      + token position + frame position  ->  per layer: LN -> K, V   (the "history cache")
+  future  i32 [B, N] (mask id V where unknown) -> embed + token position + future-frame position
+  cond = MLP(action) + MLP(sincos(rel_time))       (rel_time f32 [B], default 1 frame ahead)
+  depth x CDiT block, each adaLN-Zero-modulated by cond:
+      x += g1 * SelfAttn(mod(LN(x)))                    over the N future tokens
+      x += g2 * CrossAttn(q = mod(LN(x)), K, V)         to the tau * N history tokens
+      x += g3 * FFN(mod(LN(x)))
+  final adaLN + head: "full" Dense to V logits (the exact 64,000-way softmax), or "factorized"
+  one softmax per FSQ channel (sum(levels) logits; log p(token) = sum_d log p_d(digit_d)).
+
+Deviation from NWM's CDiT: NWM also adaLN-modulates the context frames before its
+cross-attention, which makes the history's keys/values depend on the action. Here they do
+not, so they are computed once per history (`history_cache`) and reused by every MaskGIT
+unmasking step and by every candidate action the CEM planner evaluates from that history
+(a cache of batch Bh serves queries of batch Bh * M; row b * M + m reads cache row b).
+
+Training (`loss`): MaskGIT on the future tokens (ratio from the cosine schedule, CE on the
+masked positions), plus history masking after diffusion forcing (Sec. G.1): with probability
+`history_mask_prob` an example's history is masked, each frame with its own ratio
+r ~ U[0, history_mask_max_ratio), each token of the frame independently with probability r.
+Inference (`step`, `rollout`): each history token is masked with probability
+`history_mask_infer` (paper: 20%; 0 disables), drawn from the step's key; then
+`maskgit.decode` unmasks the future from all-mask in `decode_steps` steps (paper: 8 for 16
+tokens, 4 for 8).
+
+Usage::
+
+    wm = NavWorldModel(preset("small"))
+    params = jax.jit(wm.init)(key)
+    grads = jax.grad(lambda p: wm.loss(p, batch, key)[0])(params)
+    step = jax.jit(wm.step, static_argnames=("steps",))
+    next_tokens = step(params, history, action, key)                 # i32 [B, N]
+    frames = jax.jit(wm.rollout)(params, history, actions, key)      # i32 [B, H, N]
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import numbers
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from wmplan.nn.layers import (
+    AdaLNModulation,
+    Attention,
+    Mlp,
+    dot_product_attention,
+    modulate,
+    timestep_embedding,
+)
+from wmplan.tokenizers.fsq import FSQ
+from wmplan.world_models import maskgit
+
+PRESETS = ("tiny", "small", "paper")
+HEADS = ("full", "factorized")
+_DTYPES = ("float32", "bfloat16")
+_init = nn.initializers.normal(stddev=0.02)
+_dense_init = nn.initializers.xavier_uniform()
+_NEG = -1e9  # logit of the padding levels of the factorised head (finite: no 0 * inf NaNs)
+_TIME_FEATURES = 256
+
+
+@dataclasses.dataclass(frozen=True)
+class NavConfig:
+    """Hyperparameters of the navigation world model (defaults: the `small` sizes).
+
+    Attributes:
+      num_tokens: N tokens per frame (CompACT: 8 or 16).
+      vocab_size: V token ids; the mask id is V.
+      levels: FSQ levels of the tokens (prod = V for the factorised head).
+      context: tau history frames (paper: 4).
+      action_dim: A (nav: 3 = dx, dy, dyaw).
+      depth, dim, mlp_dim, heads: transformer sizes (paper, Tab. 6: 12 / 768 / 3072 / 12).
+      head: "full" (V-way softmax) or "factorized" (one softmax per FSQ channel).
+      history_mask_prob: training: probability that an example's history is masked at all.
+      history_mask_max_ratio: training: per-frame mask ratios are drawn from U[0, this).
+      history_mask_infer: inference: probability of masking each history token (paper 0.2).
+      mask_method: MaskGIT schedule of training ratios and decoding.
+      decode_steps: unmasking steps; None = N // 2 (the paper's 8 for 16 tokens, 4 for 8),
+        see `num_decode_steps`.
+      temperature, choice_temperature: decoding defaults (see `maskgit.decode`).
+      dtype: compute dtype "float32" | "bfloat16" (parameters and logits stay float32).
+    """
+
+    num_tokens: int = 16
+    vocab_size: int = 64_000
+    levels: tuple[int, ...] = (8, 8, 8, 5, 5, 5)
+    context: int = 4
+    action_dim: int = 3
+    depth: int = 6
+    dim: int = 384
+    mlp_dim: int = 1536
+    heads: int = 6
+    head: str = "full"
+    history_mask_prob: float = 1.0
+    history_mask_max_ratio: float = 0.5
+    history_mask_infer: float = 0.2
+    mask_method: str = "cosine"
+    decode_steps: int | None = None
+    temperature: float = 1.0
+    choice_temperature: float = 4.5
+    dtype: str = "float32"
+
+    def __post_init__(self):
+        ints = ("num_tokens", "vocab_size", "context", "action_dim", "depth", "dim", "mlp_dim")
+        for name in (*ints, "heads"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+                raise ValueError(f"NavConfig.{name} must be a positive int; got {value!r}")
+        if self.vocab_size < 2:
+            raise ValueError(f"NavConfig.vocab_size must be >= 2; got {self.vocab_size}")
+        if self.dim % self.heads:
+            raise ValueError(
+                f"NavConfig.dim={self.dim} must be divisible by NavConfig.heads={self.heads}"
+            )
+        if self.head not in HEADS:
+            raise ValueError(f"NavConfig.head must be one of {HEADS}; got {self.head!r}")
+        try:
+            fsq = FSQ(tuple(self.levels))
+        except ValueError as e:
+            raise ValueError(f"NavConfig.levels: {e}") from None
+        object.__setattr__(self, "levels", fsq.levels)
+        if self.head == "factorized" and fsq.codebook_size != self.vocab_size:
+            raise ValueError(
+                f"NavConfig.levels must satisfy prod(levels) == vocab_size for the factorized "
+                f"head; got prod({fsq.levels}) = {fsq.codebook_size}, vocab_size "
+                f"{self.vocab_size}"
+            )
+        for name, hi_closed in (
+            ("history_mask_prob", True),
+            ("history_mask_max_ratio", True),
+            ("history_mask_infer", False),
+        ):
+            value = getattr(self, name)
+            ok = isinstance(value, numbers.Real) and (
+                0.0 <= value <= 1.0 if hi_closed else 0.0 <= value < 1.0
+            )
+            if not ok:
+                bounds = "[0, 1]" if hi_closed else "[0, 1)"
+                raise ValueError(f"NavConfig.{name} must be a float in {bounds}; got {value!r}")
+        try:
+            maskgit.mask_schedule(0.0, self.mask_method)
+        except ValueError as e:
+            raise ValueError(f"NavConfig.mask_method: {e}") from None
+        steps = self.decode_steps
+        if steps is not None and (
+            isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or steps < 1
+        ):
+            raise ValueError(f"NavConfig.decode_steps must be None or an int >= 1; got {steps!r}")
+        for name in ("temperature", "choice_temperature"):
+            value = getattr(self, name)
+            if not isinstance(value, numbers.Real) or value < 0:
+                raise ValueError(f"NavConfig.{name} must be a float >= 0; got {value!r}")
+        if self.dtype not in _DTYPES:
+            raise ValueError(f"NavConfig.dtype must be one of {_DTYPES}; got {self.dtype!r}")
+
+    @property
+    def num_decode_steps(self) -> int:
+        """`decode_steps`, or N // 2 (>= 1) when None: CompACT uses 8 for 16 tokens, 4 for 8."""
+        return self.decode_steps if self.decode_steps is not None else max(1, self.num_tokens // 2)
+
+
+def preset(name: str, **overrides: Any) -> NavConfig:
+    """`tiny` (CPU tests: depth 2, width 32, N = 8), `small` (one GPU, minutes: depth 6,
+    width 384, N = 16), `paper` (Tab. 6: depth 12, width 768, MLP 3072, 12 heads, N = 16).
+    All use V = 64,000 (FSQ (8, 8, 8, 5, 5, 5)) unless `overrides` (NavConfig fields) say
+    otherwise, e.g. ``preset("tiny", levels=(4, 4), vocab_size=16)``."""
+    sizes = {
+        "tiny": dict(num_tokens=8, depth=2, dim=32, mlp_dim=64, heads=2),
+        "small": dict(num_tokens=16, depth=6, dim=384, mlp_dim=1536, heads=6),
+        "paper": dict(num_tokens=16, depth=12, dim=768, mlp_dim=3072, heads=12),
+    }
+    if name not in sizes:
+        raise ValueError(f"unknown nav world model preset {name!r}; expected one of {PRESETS}")
+    return NavConfig(**{**sizes[name], **overrides})
+
+
+# -- modules -----------------------------------------------------------------------------------
+
+
+@struct.dataclass
+class HistoryCache:
+    """Per-layer cross-attention keys/values of a history window (S = tau * N)."""
+
+    k: jax.Array  # f32/bf16 [L, Bh, S, H, Dh]
+    v: jax.Array  # f32/bf16 [L, Bh, S, H, Dh]
+
+
+def _cross_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
+    """q [Bq, T, H, Dh] to k, v [Bk, S, H, Dh] with Bq = Bk * M (row b * M + m reads row b).
+
+    The M query rows that share a history are folded into the query axis, [Bk, M * T, ...]:
+    exact (cross-attention has no mask across queries) and K/V are never copied.
+    """
+    bq, t, h, d = q.shape
+    bk = k.shape[0]
+    if bq == bk:
+        return dot_product_attention(q, k, v)
+    out = dot_product_attention(q.reshape(bk, (bq // bk) * t, h, d), k, v)
+    return out.reshape(bq, t, h, d)
+
+
+class CDiTBlock(nn.Module):
+    """adaLN-Zero self-attention, cross-attention to the history, FFN (see module docstring).
+
+    `history_kv(h [Bh, S, C]) -> (k, v) [Bh, S, H, Dh]`;
+    `__call__(x [B, N, C], cond [B, C], k, v) -> [B, N, C]` with B a multiple of Bh.
+    """
+
+    dim: int
+    num_heads: int
+    mlp_dim: int
+    dtype: Any = jnp.float32
+
+    def setup(self):
+        hd = self.dim // self.num_heads
+        dense = dict(dtype=self.dtype, kernel_init=_dense_init)
+        self.modulation = AdaLNModulation(9, self.dim, self.dtype)
+        self.norm = nn.LayerNorm(use_scale=False, use_bias=False, dtype=self.dtype)
+        self.self_attn = Attention(self.num_heads, dtype=self.dtype)
+        self.cross_query = nn.DenseGeneral((self.num_heads, hd), **dense)
+        self.history_norm = nn.LayerNorm(dtype=self.dtype)
+        self.history_proj = nn.DenseGeneral((2, self.num_heads, hd), **dense)
+        self.cross_out = nn.DenseGeneral(self.dim, axis=(-2, -1), **dense)
+        self.mlp = Mlp(self.mlp_dim, dtype=self.dtype)
+
+    def history_kv(self, h: jax.Array) -> tuple[jax.Array, jax.Array]:
+        kv = self.history_proj(self.history_norm(h))  # [Bh, S, 2, H, Dh]
+        return kv[:, :, 0], kv[:, :, 1]
+
+    def __call__(self, x: jax.Array, cond: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
+        s_sa, c_sa, g_sa, s_ca, c_ca, g_ca, s_ff, c_ff, g_ff = self.modulation(cond)
+        x = x + g_sa * self.self_attn(modulate(self.norm(x), s_sa, c_sa))
+        q = self.cross_query(modulate(self.norm(x), s_ca, c_ca))  # [B, N, H, Dh]
+        x = x + g_ca * self.cross_out(_cross_attention(q, k, v))
+        return x + g_ff * self.mlp(modulate(self.norm(x), s_ff, c_ff))
+
+
+class NavCDiT(nn.Module):
+    """The network: `history_kv` (the cache) and `future_logits`; `__call__` runs both.
+
+    history i32 [Bh, tau, N], tokens i32 [B, N], action f32 [B, A], rel_time f32 [B]
+    -> f32 [B, N, out_dim] (ids in [0, vocab_size]; vocab_size is the mask id).
+    """
+
+    num_tokens: int
+    context: int
+    vocab_size: int
+    out_dim: int
+    dim: int
+    depth: int
+    num_heads: int
+    mlp_dim: int
+    dtype: Any = jnp.float32
+
+    def setup(self):
+        dim, dtype = self.dim, self.dtype
+        self.token_embed = nn.Embed(self.vocab_size + 1, dim, embedding_init=_init, dtype=dtype)
+        self.token_pos = self.param("token_pos", _init, (self.num_tokens, dim), jnp.float32)
+        # Frames 0..tau-1 are the history (oldest first), frame tau the predicted one.
+        self.frame_pos = self.param("frame_pos", _init, (self.context + 1, dim), jnp.float32)
+        self.action_embed = Mlp(dim, dim, dtype=dtype)
+        self.time_embed = Mlp(dim, dim, dtype=dtype)
+        self.blocks = [
+            CDiTBlock(dim, self.num_heads, self.mlp_dim, dtype) for _ in range(self.depth)
+        ]
+        self.final_modulation = AdaLNModulation(2, dim, dtype)
+        self.final_norm = nn.LayerNorm(use_scale=False, use_bias=False, dtype=dtype)
+        self.head = nn.Dense(self.out_dim, dtype=dtype, kernel_init=nn.initializers.zeros)
+
+    def history_kv(self, history: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """history i32 [Bh, tau, N] -> (k, v) each [L, Bh, tau * N, H, Dh]."""
+        bh, tau, n = history.shape
+        pos = self.token_pos[None, :] + self.frame_pos[:tau, None]  # f32 [tau, N, C]
+        h = self.token_embed(history) + pos.astype(self.dtype)
+        h = h.reshape(bh, tau * n, self.dim)
+        kvs = [block.history_kv(h) for block in self.blocks]
+        return jnp.stack([k for k, _ in kvs]), jnp.stack([v for _, v in kvs])
+
+    def future_logits(
+        self, tokens: jax.Array, action: jax.Array, rel_time: jax.Array, k: jax.Array, v: jax.Array
+    ) -> jax.Array:
+        """tokens i32 [B, N], action f32 [B, A], rel_time f32 [B], k/v [L, Bh, S, H, Dh]."""
+        pos = self.token_pos + self.frame_pos[self.context]  # f32 [N, C]
+        x = self.token_embed(tokens) + pos.astype(self.dtype)  # [B, N, C]
+        time = timestep_embedding(rel_time, _TIME_FEATURES).astype(self.dtype)
+        cond = self.action_embed(action.astype(self.dtype)) + self.time_embed(time)  # [B, C]
+        for i, block in enumerate(self.blocks):
+            x = block(x, cond, k[i], v[i])
+        shift, scale = self.final_modulation(cond)
+        x = modulate(self.final_norm(x), shift, scale)
+        return self.head(x).astype(jnp.float32)
+
+    def __call__(self, history, tokens, action, rel_time):
+        return self.future_logits(tokens, action, rel_time, *self.history_kv(history))
+
+
+# -- validation ----------------------------------------------------------------------------------
+
+
+def _is_concrete(x: Any) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+def _int_array(name: str, x: Any, expected: str, shape_ok) -> jax.Array:
+    shape, dtype = getattr(x, "shape", None), getattr(x, "dtype", None)
+    if shape is None or not shape_ok(tuple(shape)):
+        raise ValueError(f"{name} must be {expected}; got shape {shape}")
+    if not jnp.issubdtype(dtype, jnp.integer):
+        raise ValueError(f"{name} must be {expected}; got dtype {dtype}")
+    return x
+
+
+def _check_range(name: str, x: Any, hi: int, what: str) -> None:
+    """Token ids in [0, hi) when `x` is concrete (tracers are skipped: no host sync in jit)."""
+    if _is_concrete(x):
+        values = np.asarray(x)
+        if values.size and (values.min() < 0 or values.max() >= hi):
+            raise ValueError(
+                f"{name} must hold {what} in [0, {hi}); got values in "
+                f"[{values.min()}, {values.max()}]"
+            )
+
+
+# -- the world model ---------------------------------------------------------------------------
+
+
+class NavWorldModel:
+    """The CompACT navigation world model (see the module docstring).
+
+    All methods are pure functions of their arguments (jittable; `steps` is static). Shapes:
+    B batch, tau = `context`, N = `num_tokens`, V = `vocab_size`, A = `action_dim`,
+    D = len(levels), Lmax = max(levels).
+
+    `logits` returns f32 [B, N, V] for the "full" head; for the "factorized" head, the
+    per-channel logits f32 [B, N, D, Lmax] (channel d's levels in [..., d, :L_d], padding
+    at -1e9); `log_probs` turns either into joint log-probabilities f32 [B, N, V] and
+    `token_log_prob` gives the log-probability of given tokens without materialising V.
+    """
+
+    def __init__(self, config: NavConfig):
+        self.config = config
+        self.fsq = FSQ(config.levels)
+        levels = np.asarray(self.fsq.levels)
+        # Flat sum(levels) head outputs -> padded [D, Lmax] (static gather tables).
+        lmax = int(levels.max())
+        offsets = np.concatenate([[0], np.cumsum(levels)[:-1]])
+        level_idx = np.arange(lmax)[None, :]
+        self._valid = level_idx < levels[:, None]  # bool [D, Lmax]
+        self._gather = np.where(self._valid, offsets[:, None] + level_idx, 0)  # i32 [D, Lmax]
+        self._basis = np.concatenate([[1], np.cumprod(levels[:-1])]).astype(np.int32)  # [D]
+        out_dim = config.vocab_size if config.head == "full" else int(levels.sum())
+        self.net = NavCDiT(
+            num_tokens=config.num_tokens,
+            context=config.context,
+            vocab_size=config.vocab_size,
+            out_dim=out_dim,
+            dim=config.dim,
+            depth=config.depth,
+            num_heads=config.heads,
+            mlp_dim=config.mlp_dim,
+            dtype=jnp.dtype(config.dtype),
+        )
+
+    # -- static facts ------------------------------------------------------------------------
+    @property
+    def num_tokens(self) -> int:
+        return self.config.num_tokens
+
+    @property
+    def vocab_size(self) -> int:
+        return self.config.vocab_size
+
+    @property
+    def mask_id(self) -> int:
+        """The mask token id, V (outside the vocabulary)."""
+        return self.config.vocab_size
+
+    @property
+    def context(self) -> int:
+        return self.config.context
+
+    @property
+    def action_dim(self) -> int:
+        return self.config.action_dim
+
+    @property
+    def factorized(self) -> bool:
+        return self.config.head == "factorized"
+
+    # -- boundary checks -----------------------------------------------------------------------
+    def _history(self, history: Any, name: str = "history") -> jax.Array:
+        tau, n = self.context, self.num_tokens
+        _int_array(
+            name,
+            history,
+            f"int [B, tau={tau}, N={n}] (the last {tau} frames of {n} tokens)",
+            lambda s: len(s) == 3 and s[1:] == (tau, n),
+        )
+        _check_range(name, history, self.vocab_size, "token ids")
+        return jnp.asarray(history).astype(jnp.int32)
+
+    def _tokens(self, tokens: Any, batch: int, name: str, *, allow_mask: bool) -> jax.Array:
+        n = self.num_tokens
+        _int_array(name, tokens, f"int [B={batch}, N={n}]", lambda s: s == (batch, n))
+        hi = self.vocab_size + 1 if allow_mask else self.vocab_size
+        _check_range(
+            name, tokens, hi, "token ids (mask id V allowed)" if allow_mask else "token ids"
+        )
+        return jnp.asarray(tokens).astype(jnp.int32)
+
+    def _action(self, action: Any, history_batch: int, name: str = "action") -> jax.Array:
+        """f32 [B, A] with B a multiple of the history batch."""
+        shape = getattr(action, "shape", None)
+        a = self.action_dim
+        if shape is None or len(shape) != 2 or shape[1] != a:
+            raise ValueError(f"{name} must be f32 [B, A={a}]; got shape {shape}")
+        if shape[0] % history_batch:
+            raise ValueError(
+                f"{name} batch {shape[0]} must be a multiple of the history batch "
+                f"{history_batch} (row b * M + m uses history row b)"
+            )
+        return jnp.asarray(action).astype(jnp.float32)
+
+    def _rel_time(self, rel_time: Any, batch: int) -> jax.Array:
+        if rel_time is None:
+            return jnp.ones((batch,), jnp.float32)
+        rel_time = jnp.asarray(rel_time, jnp.float32)
+        if rel_time.ndim == 0:
+            return jnp.broadcast_to(rel_time, (batch,))
+        if rel_time.shape != (batch,):
+            raise ValueError(f"rel_time must be a scalar or f32 [B={batch}]; got {rel_time.shape}")
+        return rel_time
+
+    def _history_mask(self, history_mask: Any, shape: tuple[int, ...]) -> jax.Array | None:
+        if history_mask is None:
+            return None
+        if getattr(history_mask, "shape", None) != shape or history_mask.dtype != jnp.bool_:
+            raise ValueError(
+                f"history_mask must be bool {list(shape)} (True = masked); got "
+                f"{getattr(history_mask, 'dtype', None)} {getattr(history_mask, 'shape', None)}"
+            )
+        return history_mask
+
+    # -- network -------------------------------------------------------------------------------
+    def init(self, key: jax.Array) -> dict[str, Any]:
+        """Parameters (the flax "params" collection) from a PRNG key."""
+        tau, n = self.context, self.num_tokens
+        history = jnp.zeros((1, tau, n), jnp.int32)
+        tokens = jnp.full((1, n), self.mask_id, jnp.int32)
+        action = jnp.zeros((1, self.action_dim), jnp.float32)
+        variables = self.net.init(key, history, tokens, action, jnp.ones((1,), jnp.float32))
+        return dict(variables["params"])
+
+    def history_cache(
+        self, params: dict[str, Any], history: jax.Array, *, history_mask: jax.Array | None = None
+    ) -> HistoryCache:
+        """Per-layer keys/values of the history (computed once per history window).
+
+        Args:
+          params: from `init`.
+          history: int [Bh, tau, N] token ids in [0, V).
+          history_mask: optional bool [Bh, tau, N]; True positions are replaced by the mask id.
+
+        Returns:
+          `HistoryCache` with k, v [L, Bh, tau * N, H, Dh]; it serves any query batch
+          B = Bh * M (row b * M + m attends to history row b).
+        """
+        history = self._history(history)
+        history_mask = self._history_mask(history_mask, history.shape)
+        if history_mask is not None:
+            history = maskgit.apply_mask(history, history_mask, self.mask_id)
+        k, v = self.net.apply({"params": params}, history, method=NavCDiT.history_kv)
+        return HistoryCache(k=k, v=v)
+
+    def logits_from_cache(
+        self,
+        params: dict[str, Any],
+        cache: HistoryCache,
+        action: jax.Array,
+        tokens: jax.Array,
+        *,
+        rel_time: jax.Array | float | None = None,
+    ) -> jax.Array:
+        """Logits of the future tokens given a `history_cache` (see `logits` for shapes).
+
+        action f32 [B, A] and tokens int [B, N] (mask id where unknown) with B a multiple of
+        the cache's batch; rel_time f32 [] or [B] (default 1.0).
+        """
+        action = self._action(action, cache.k.shape[1])
+        b = action.shape[0]
+        tokens = self._tokens(tokens, b, "tokens", allow_mask=True)
+        out = self.net.apply(
+            {"params": params},
+            tokens,
+            action,
+            self._rel_time(rel_time, b),
+            cache.k,
+            cache.v,
+            method=NavCDiT.future_logits,
+        )
+        return self._channel_logits(out) if self.factorized else out
+
+    def logits(
+        self,
+        params: dict[str, Any],
+        history: jax.Array,
+        action: jax.Array,
+        tokens: jax.Array,
+        *,
+        rel_time: jax.Array | float | None = None,
+        history_mask: jax.Array | None = None,
+    ) -> jax.Array:
+        """One forward pass.
+
+        Args:
+          params: from `init`.
+          history: int [Bh, tau, N] token ids in [0, V).
+          action: f32 [B, A], B a multiple of Bh (usually B = Bh).
+          tokens: int [B, N] future tokens, the mask id V where unknown.
+          rel_time: f32 [] or [B] time offset of the predicted frame (default 1.0).
+          history_mask: optional bool [Bh, tau, N], True = history token masked.
+
+        Returns:
+          "full" head: f32 [B, N, V]; "factorized": per-channel f32 [B, N, D, Lmax].
+        """
+        history = self._history(history)
+        b = self._action(action, history.shape[0]).shape[0]  # validate before any compute
+        self._tokens(tokens, b, "tokens", allow_mask=True)
+        self._rel_time(rel_time, b)
+        cache = self.history_cache(params, history, history_mask=history_mask)
+        return self.logits_from_cache(params, cache, action, tokens, rel_time=rel_time)
+
+    def _channel_logits(self, flat: jax.Array) -> jax.Array:
+        """f32 [..., sum(levels)] -> padded per-channel logits f32 [..., D, Lmax]."""
+        return jnp.where(self._valid, flat[..., self._gather], _NEG)
+
+    def log_probs(self, logits: jax.Array) -> jax.Array:
+        """Joint log-probabilities f32 [..., V] from `logits` of either head.
+
+        For the factorised head, log p(token) = sum_d log_softmax(channel d)[digit_d].
+        Materialises V per token: meant for small V, tests and analysis, not the planner.
+        """
+        if not self.factorized:
+            return jax.nn.log_softmax(logits.astype(jnp.float32), axis=-1)
+        logp = jax.nn.log_softmax(logits.astype(jnp.float32), axis=-1)  # [..., D, Lmax]
+        digits = self.fsq.indices_to_digits(jnp.arange(self.vocab_size))  # i32 [V, D]
+        channels = jnp.arange(self.fsq.num_channels)
+        return jnp.sum(logp[..., channels, digits], axis=-1)  # [..., V]
+
+    def token_log_prob(self, logits: jax.Array, tokens: jax.Array) -> jax.Array:
+        """log p(tokens) f32 [...] from `logits` of either head and tokens int [...] in [0, V)."""
+        logp = jax.nn.log_softmax(logits.astype(jnp.float32), axis=-1)
+        tokens = jnp.asarray(tokens).astype(jnp.int32)
+        if not self.factorized:
+            return jnp.take_along_axis(logp, tokens[..., None], axis=-1)[..., 0]
+        digits = self.fsq.indices_to_digits(tokens)  # i32 [..., D]
+        return jnp.sum(jnp.take_along_axis(logp, digits[..., None], axis=-1)[..., 0], axis=-1)
+
+    # -- training ------------------------------------------------------------------------------
+    def train_history_mask(self, key: jax.Array, batch: int) -> jax.Array:
+        """Diffusion-forcing history mask for training: bool [B, tau, N] (True = masked).
+
+        An example is masked with probability `history_mask_prob`; each of its frames draws
+        r ~ U[0, history_mask_max_ratio) and masks each token with probability r.
+        """
+        cfg, tau, n = self.config, self.context, self.num_tokens
+        # One uniform draw sliced three ways: every random call site costs CPU compile time.
+        u = jax.random.uniform(key, (batch * (1 + tau + tau * n),))
+        apply = u[:batch] < cfg.history_mask_prob  # bool [B]
+        ratio = u[batch : batch * (1 + tau)].reshape(batch, tau) * cfg.history_mask_max_ratio
+        tokens_u = u[batch * (1 + tau) :].reshape(batch, tau, n)
+        return (tokens_u < ratio[..., None]) & apply[:, None, None]
+
+    def inference_history_mask(self, key: jax.Array, batch: int) -> jax.Array | None:
+        """bool [B, tau, N], each token masked with probability `history_mask_infer`; None
+        when that is 0. Deterministic given the key."""
+        p = self.config.history_mask_infer
+        if p == 0:
+            return None
+        shape = (batch, self.context, self.num_tokens)
+        return (jax.random.uniform(key, (math.prod(shape),)) < p).reshape(shape)
+
+    def _cross_entropy(self, logits, targets, mask):
+        """(loss, accuracy) over masked positions; token-level for both heads."""
+        if not self.factorized:
+            return maskgit.masked_cross_entropy(logits, targets, mask)
+        nll = -self.token_log_prob(logits, targets)  # f32 [B, N]
+        digits = self.fsq.indices_to_digits(targets)  # i32 [B, N, D]
+        correct = jnp.all(jnp.argmax(logits, axis=-1) == digits, axis=-1)  # bool [B, N]
+        weight = mask.astype(jnp.float32)
+        denom = jnp.maximum(jnp.sum(weight), 1.0)
+        return jnp.sum(nll * weight) / denom, jnp.sum(correct * weight) / denom
+
+    def loss(
+        self, params: dict[str, Any], batch: dict[str, jax.Array], key: jax.Array
+    ) -> tuple[jax.Array, dict[str, jax.Array]]:
+        """Masked generative loss on the next frame with a randomly masked history.
+
+        Args:
+          params: from `init`.
+          batch: ``{"history": int [B, tau, N], "action": f32 [B, A], "next": int [B, N]}``
+            and optionally ``"rel_time": f32 [B]`` (default 1.0); token ids in [0, V).
+          key: PRNG key (future mask ratio and positions, history mask).
+
+        Returns:
+          (loss f32 [], metrics of f32 []: loss (nats per masked token), accuracy (masked
+          tokens whose argmax is right; all channels right for the factorised head),
+          mask_ratio (fraction of future tokens masked), history_mask_ratio).
+        """
+        for name in ("history", "action", "next"):
+            if name not in batch:
+                raise ValueError(f"batch must have keys history, action, next; missing {name!r}")
+        history = self._history(batch["history"], "batch['history']")
+        b = history.shape[0]
+        action = self._action(batch["action"], b, "batch['action']")
+        if action.shape[0] != b:
+            raise ValueError(f"batch['action'] must have batch {b}; got {action.shape[0]}")
+        targets = self._tokens(batch["next"], b, "batch['next']", allow_mask=False)
+        rel_time = self._rel_time(batch.get("rel_time"), b)
+
+        k_ratio, k_mask, k_history = jax.random.split(key, 3)
+        ratio = maskgit.sample_mask_ratio(k_ratio, (b,), self.config.mask_method)
+        mask = maskgit.random_mask(k_mask, (b, self.num_tokens), ratio)  # bool [B, N]
+        inputs = maskgit.apply_mask(targets, mask, self.mask_id)
+        history_mask = self.train_history_mask(k_history, b)
+        logits = self.logits(
+            params, history, action, inputs, rel_time=rel_time, history_mask=history_mask
+        )
+        loss, accuracy = self._cross_entropy(logits, targets, mask)
+        metrics = {
+            "loss": loss,
+            "accuracy": accuracy,
+            "mask_ratio": jnp.mean(mask.astype(jnp.float32)),
+            "history_mask_ratio": jnp.mean(history_mask.astype(jnp.float32)),
+        }
+        return loss, metrics
+
+    # -- inference -----------------------------------------------------------------------------
+    def _sample_factorized(
+        self, key: jax.Array, logits: jax.Array, temperature: jax.Array
+    ) -> tuple[jax.Array, jax.Array]:
+        """`maskgit.decode` sampler: per-channel logits f32 [B, N, D, Lmax], temperature f32
+        [B] -> (tokens i32 [B, N], log p(tokens) f32 [B, N]); the channels are independent
+        given the inputs, so sampling each is sampling the joint."""
+        gumbel = jax.random.gumbel(key, (logits.size,)).reshape(logits.shape)
+        digits = jnp.argmax(logits + temperature[:, None, None, None] * gumbel, axis=-1)
+        tokens = jnp.sum(digits.astype(jnp.int32) * self._basis, axis=-1)
+        return tokens, self.token_log_prob(logits, tokens)
+
+    def step_from_cache(
+        self,
+        params: dict[str, Any],
+        cache: HistoryCache,
+        action: jax.Array,
+        key: jax.Array,
+        *,
+        steps: int | None = None,
+        temperature: jax.Array | float | None = None,
+        rel_time: jax.Array | float | None = None,
+    ) -> jax.Array:
+        """MaskGIT-decode the next frame from a `history_cache`: action f32 [B, A] (B a
+        multiple of the cache batch) -> tokens i32 [B, N] in [0, V). See `step`."""
+        cfg = self.config
+        steps = cfg.num_decode_steps if steps is None else steps
+        temperature = cfg.temperature if temperature is None else temperature
+        action = self._action(action, cache.k.shape[1])
+        b = action.shape[0]
+        rel_time = self._rel_time(rel_time, b)
+
+        def tokens_to_logits(tokens):  # the cache is closed over: computed once, outside
+            return self.logits_from_cache(params, cache, action, tokens, rel_time=rel_time)
+
+        return maskgit.decode(
+            key,
+            tokens_to_logits,
+            jnp.full((b, self.num_tokens), self.mask_id, jnp.int32),
+            mask_id=self.mask_id,
+            num_steps=steps,
+            temperature=temperature,
+            method=cfg.mask_method,
+            choice_temperature=cfg.choice_temperature,
+            sample_fn=self._sample_factorized if self.factorized else None,
+        )
+
+    def step(
+        self,
+        params: dict[str, Any],
+        history: jax.Array,
+        action: jax.Array,
+        key: jax.Array,
+        *,
+        steps: int | None = None,
+        temperature: jax.Array | float | None = None,
+        rel_time: jax.Array | float | None = None,
+    ) -> jax.Array:
+        """Predict z_{t+1}: mask `history_mask_infer` of the history, cache it, unmask.
+
+        Args:
+          params: from `init`.
+          history: int [Bh, tau, N] token ids in [0, V), oldest frame first.
+          action: f32 [B, A], B a multiple of Bh (candidates sharing a history share its
+            cache and its history mask).
+          key: PRNG key, split into (history mask, decoding).
+          steps: unmasking steps (static; default `config.num_decode_steps`).
+          temperature: sampling temperature (traced; default `config.temperature`).
+          rel_time: f32 [] or [B] (default 1.0).
+
+        Returns:
+          i32 [B, N] next-frame tokens in [0, V).
+        """
+        history = self._history(history)
+        self._rel_time(rel_time, self._action(action, history.shape[0]).shape[0])
+        key_history, key_decode = jax.random.split(key)
+        history_mask = self.inference_history_mask(key_history, history.shape[0])
+        cache = self.history_cache(params, history, history_mask=history_mask)
+        return self.step_from_cache(
+            params,
+            cache,
+            action,
+            key_decode,
+            steps=steps,
+            temperature=temperature,
+            rel_time=rel_time,
+        )
+
+    def rollout(
+        self,
+        params: dict[str, Any],
+        history: jax.Array,
+        actions: jax.Array,
+        key: jax.Array,
+        *,
+        steps: int | None = None,
+        temperature: jax.Array | float | None = None,
+    ) -> jax.Array:
+        """Autoregressive rollout: `lax.scan` of `step` over a sliding history window.
+
+        Step t uses ``jax.random.fold_in(key, t)``, so a length-1 rollout equals
+        ``step(params, history, actions[:, 0], fold_in(key, 0))`` and the first k frames do
+        not depend on later actions or on the horizon.
+
+        Args:
+          params: from `init`.
+          history: int [Bh, tau, N] token ids in [0, V).
+          actions: f32 [B, H, A], B a multiple of Bh (each history row is repeated for its
+            B / Bh candidates).
+          key: PRNG key.
+          steps, temperature: as in `step`.
+
+        Returns:
+          i32 [B, H, N] predicted frames z_{t+1..t+H}.
+        """
+        history = self._history(history)
+        shape, a = getattr(actions, "shape", None), self.action_dim
+        if shape is None or len(shape) != 3 or shape[1] < 1 or shape[2] != a:
+            raise ValueError(f"actions must be f32 [B, H >= 1, A={a}]; got shape {shape}")
+        self._action(actions[:, 0], history.shape[0], "actions")
+        actions = jnp.asarray(actions, jnp.float32)
+        b, horizon = shape[0], shape[1]
+        history = jnp.repeat(history, b // history.shape[0], axis=0)  # i32 [B, tau, N]
+
+        def body(window, inputs):
+            t, action = inputs
+            step_key = jax.random.fold_in(key, t)
+            nxt = self.step(params, window, action, step_key, steps=steps, temperature=temperature)
+            return jnp.concatenate([window[:, 1:], nxt[:, None]], axis=1), nxt
+
+        xs = (jnp.arange(horizon), jnp.swapaxes(actions, 0, 1))
+        _, frames = jax.lax.scan(body, history, xs)  # i32 [H, B, N]
+        return jnp.swapaxes(frames, 0, 1)
