@@ -7,11 +7,16 @@
 * `costs`: `latent_cost` (Eq. 3), `pixel_cost`, `lpips_cost`, `energy` and its terms,
   `mean_over_rollouts`.
 
-See docs/planning.md. (The `Agent`, which bundles tokenizer, world model, cost and planner,
-lives in `agent.py` and is exported here once it exists.)
+* `agent`: `Agent` (tokenizer + world model + cost + CEM behind one jitted `act`),
+  `AgentConfig`, `AgentState`.
+* `mpc`: `closed_loop` / `make_closed_loop`, E episodes x T steps of (act, env.step) in one
+  jitted scan.
+
+See docs/planning.md.
 """
 
-from wmplan.planning import cem, costs, parametrize
+from wmplan.planning import agent, cem, costs, mpc, parametrize
+from wmplan.planning.agent import Agent, AgentConfig, AgentState
 from wmplan.planning.cem import CEMParams, CEMState
 from wmplan.planning.costs import energy, latent_cost, mean_over_rollouts, pixel_cost
 from wmplan.planning.parametrize import (
@@ -24,17 +29,22 @@ from wmplan.planning.parametrize import (
 
 __all__ = [
     "PARAMETRIZATIONS",
+    "Agent",
+    "AgentConfig",
+    "AgentState",
     "CEMParams",
     "CEMState",
     "FreeSequence",
     "Parametrization",
     "StraightLine",
+    "agent",
     "cem",
     "costs",
     "energy",
     "integrate_actions",
     "latent_cost",
     "mean_over_rollouts",
+    "mpc",
     "parametrize",
     "pixel_cost",
 ]

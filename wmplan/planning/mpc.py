@@ -1,0 +1,204 @@
+"""Closed-loop MPC evaluation in JAX envs: one jitted program that resets E episodes, renders
+their goals and runs ``lax.scan`` over T steps of (``agent.act``, ``env.step``), vmapped over
+episodes (CompACT Sec. H, NWM's goal-conditioned navigation, executed as receding-horizon
+control instead of NWM's open-loop single plan).
+
+What an env must provide (every wmplan MJX task with a goal does; `nav` is the reference):
+
+* ``reset(key) -> State`` and ``step(state, action f32 [A]) -> State``, brax-style and pure
+  (jittable, vmappable). Pass the bare env: an auto-reset wrapper would restart an episode
+  in the middle of the scan.
+* ``state.obs["image"]`` u8 [S, S, 3] at the tokenizer's image size, and
+  ``state.obs["pose"]`` f32 [3] (x, y, yaw), or [2] (x, y) for envs without a heading.
+* The goal: by default ``state.info["goal"]`` (a pose like ``obs["pose"]``) and
+  ``env.goal_obs(state)["image"]``, the image seen at the goal (`NavEnv.goal_obs`). Any
+  other env passes ``goal_fn(state) -> (goal_image u8 [S, S, 3], goal_pose f32 [3])``.
+* With ``stop_on_success`` (default), the zero action must mean "stay" (true for nav, whose
+  action is a waypoint delta): an episode that reached its goal keeps executing zeros.
+
+Success is reaching the goal position within ``tolerance`` metres (paper-style, 0.3 m by
+default; `NavConfig.goal_tolerance` is the same number), optionally also the heading within
+``yaw_tolerance`` radians, at any step up to T (the first time counts).
+"""
+
+from __future__ import annotations
+
+import numbers
+from collections.abc import Callable, Mapping
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from wmplan.planning.agent import Agent
+
+GoalFn = Callable[[Any], tuple[jax.Array, jax.Array]]
+
+
+def _wrap(a: jax.Array) -> jax.Array:
+    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
+
+
+def default_goal_fn(env: Any) -> GoalFn:
+    """``state -> (env.goal_obs(state)["image"], state.info["goal"])``.
+
+    Raises:
+      ValueError naming `goal_fn` when the env has no `goal_obs`.
+    """
+    if not callable(getattr(env, "goal_obs", None)):
+        raise ValueError(
+            f"goal_fn: {type(env).__name__} has no goal_obs(state); pass goal_fn(state) -> "
+            f"(goal_image u8 [S, S, 3], goal_pose f32 [3])"
+        )
+    return lambda state: (env.goal_obs(state)["image"], state.info["goal"])
+
+
+def goal_errors(pose: jax.Array, goal: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(position error f32 [...], |wrapped yaw error| f32 [...]; 0 for 2-D poses)."""
+    dist = jnp.linalg.norm(pose[..., :2] - goal[..., :2], axis=-1)
+    if pose.shape[-1] < 3 or goal.shape[-1] < 3:
+        return dist, jnp.zeros_like(dist)
+    return dist, jnp.abs(_wrap(pose[..., 2] - goal[..., 2]))
+
+
+def make_closed_loop(
+    env: Any,
+    agent: Agent,
+    *,
+    episodes: int,
+    max_steps: int,
+    goal_fn: GoalFn | None = None,
+    tolerance: float = 0.3,
+    yaw_tolerance: float | None = None,
+    stop_on_success: bool = True,
+    compiler_options: Mapping[str, Any] | None = None,
+) -> Callable[[jax.Array], dict[str, jax.Array]]:
+    """Build (and jit once) the closed-loop program ``run(key) -> metrics``.
+
+    Args:
+      env: a pure JAX env with a goal (module docstring).
+      agent: an `Agent` whose tokenizer takes the env's images.
+      episodes: E episodes, vmapped (static).
+      max_steps: T control steps per episode, one `lax.scan` (static).
+      goal_fn: ``state -> (goal_image, goal_pose)``; default `default_goal_fn(env)`.
+      tolerance: success radius in metres.
+      yaw_tolerance: also require the heading error below this (radians); None: position only.
+      stop_on_success: execute zero actions once an episode has succeeded.
+      compiler_options: XLA options for `jax.jit` (e.g. a lower backend optimisation level
+        for CPU tests, where compiling costs more than running).
+
+    Returns:
+      ``run(key)``; the agent's parameters are arguments of the jitted program (not baked-in
+      constants), so a new checkpoint of the same shapes reuses the compilation. metrics (E
+      episodes, T steps): ``success`` bool [E], ``steps_to_success`` i32 [E] (actions executed
+      before the goal was first reached; -1 if never), ``final_dist`` / ``final_yaw_error``
+      f32 [E] (after T steps), ``min_dist`` f32 [E], ``poses`` f32 [E, T + 1, P] (start pose
+      first), ``goal`` f32 [E, P], ``actions`` f32 [E, T, A], ``predicted_cost`` f32 [E, T]
+      (the executed candidate's planning cost), ``all_nonfinite`` bool [E, T],
+      ``env_metrics`` (each of ``state.metrics`` as [E, T]) and ``success_rate`` f32 [].
+
+    Raises:
+      ValueError naming the argument: non-positive sizes or tolerance, no goal source.
+    """
+    for name, value in (("episodes", episodes), ("max_steps", max_steps)):
+        if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
+            raise ValueError(f"{name} must be a static int >= 1; got {value!r}")
+    if not float(tolerance) > 0:
+        raise ValueError(f"tolerance must be > 0 metres; got {tolerance!r}")
+    if yaw_tolerance is not None and not float(yaw_tolerance) > 0:
+        raise ValueError(f"yaw_tolerance must be None or > 0 radians; got {yaw_tolerance!r}")
+    if not isinstance(agent, Agent):
+        raise ValueError(f"agent must be a wmplan.planning.Agent; got {type(agent).__name__}")
+    goal_fn = default_goal_fn(env) if goal_fn is None else goal_fn
+
+    def reached(pose, goal):
+        dist, yaw_err = goal_errors(pose, goal)
+        ok = dist < tolerance
+        if yaw_tolerance is not None:
+            ok = ok & (yaw_err < yaw_tolerance)
+        return ok, dist, yaw_err
+
+    act = jax.vmap(agent.act_with, in_axes=(None, 0, 0, None, 0))
+    init = jax.vmap(agent.init_with, in_axes=(None, 0, 0))
+
+    def run(params, key):
+        k_reset, k_act = jax.random.split(key)
+        env_state = jax.vmap(env.reset)(jax.random.split(k_reset, episodes))
+        goal_image, goal_pose = jax.vmap(goal_fn)(env_state)
+        agent_state = init(params, env_state.obs["image"], goal_image)
+        ok0, dist0, _ = reached(env_state.obs["pose"], goal_pose)
+        first = jnp.where(ok0, 0, -1).astype(jnp.int32)  # i32 [E]
+
+        def body(carry, t):
+            env_state, agent_state, done, first, min_dist = carry
+            keys = jax.random.split(jax.random.fold_in(k_act, t), episodes)
+            action, agent_state, info = act(params, agent_state, env_state.obs["image"], None, keys)
+            if stop_on_success:
+                action = jnp.where(done[:, None], 0.0, action)
+            env_state = jax.vmap(env.step)(env_state, action)
+            ok, dist, _ = reached(env_state.obs["pose"], goal_pose)
+            first = jnp.where(~done & ok, t + 1, first)
+            out = {
+                "pose": env_state.obs["pose"],
+                "action": action,
+                "cost": info["cost"],
+                "all_nonfinite": info["all_nonfinite"],
+                "env_metrics": env_state.metrics,
+            }
+            carry = (env_state, agent_state, done | ok, first, jnp.minimum(min_dist, dist))
+            return carry, out
+
+        carry = (env_state, agent_state, ok0, first, dist0)
+        carry, out = jax.lax.scan(body, carry, jnp.arange(max_steps, dtype=jnp.int32))
+        final_state, _, done, first, min_dist = carry
+        _, final_dist, final_yaw = reached(final_state.obs["pose"], goal_pose)
+        per_step = lambda x: jnp.swapaxes(x, 0, 1)  # [T, E, ...] -> [E, T, ...]
+        poses = jnp.concatenate([env_state.obs["pose"][:, None], per_step(out["pose"])], 1)
+        return {
+            "success": done,
+            "steps_to_success": first,
+            "final_dist": final_dist,
+            "final_yaw_error": final_yaw,
+            "min_dist": min_dist,
+            "poses": poses,
+            "goal": goal_pose,
+            "actions": per_step(out["action"]),
+            "predicted_cost": per_step(out["cost"]),
+            "all_nonfinite": per_step(out["all_nonfinite"]),
+            "env_metrics": jax.tree.map(per_step, out["env_metrics"]),
+            "success_rate": jnp.mean(done.astype(jnp.float32)),
+        }
+
+    jitted = jax.jit(
+        run, compiler_options=None if compiler_options is None else dict(compiler_options)
+    )
+    return lambda key: jitted(agent.params, key)
+
+
+def closed_loop(
+    env: Any,
+    agent: Agent,
+    key: jax.Array,
+    *,
+    episodes: int,
+    max_steps: int,
+    goal_fn: GoalFn | None = None,
+    tolerance: float = 0.3,
+    yaw_tolerance: float | None = None,
+    stop_on_success: bool = True,
+    compiler_options: Mapping[str, Any] | None = None,
+) -> dict[str, jax.Array]:
+    """Run E closed-loop episodes of T steps (compiles once per call; reuse
+    `make_closed_loop` to run many keys). Arguments and metrics: `make_closed_loop`."""
+    run = make_closed_loop(
+        env,
+        agent,
+        episodes=episodes,
+        max_steps=max_steps,
+        goal_fn=goal_fn,
+        tolerance=tolerance,
+        yaw_tolerance=yaw_tolerance,
+        stop_on_success=stop_on_success,
+        compiler_options=compiler_options,
+    )
+    return run(key)
