@@ -7,7 +7,10 @@ latest checkpoint, finished evaluations are not redone):
   2. train the target tokenizer, then CompACT tokenizers at each `--tokens` count;
   3. evaluate the tokenizers on held-out layouts (PSNR, SSIM, token accuracy, a grid);
   4. train a nav world model (CDiT) on the tokens of each tokenizer;
-  5. evaluate the world models on held-out layouts (token accuracy, rollout PSNR, strips).
+  5. evaluate the world models on held-out layouts (token accuracy, rollout PSNR, strips);
+  6. plan with each world model (CEM, NWM protocol: start and goal frames H = 8 steps apart
+     on held-out trajectories; ATE / RPE of the planned trajectory, plan latency) and run
+     closed-loop goal reaching in MJX on held-out layouts (success rate).
 
     # one GPU:
     python experiments/compact_nav.py --preset small --out runs/compact_nav
@@ -17,8 +20,9 @@ latest checkpoint, finished evaluations are not redone):
 
 `--deadline S` stops before a stage that would start after S seconds of wall time (what is
 done stays on disk and a rerun continues), so a run fits a fixed time slot. Results land in
-`<out>/eval/` (tokenizer_eval.json, reconstructions.png) and `<out>/wm_eval/`
-(world_model_eval.json, rollouts.png).
+`<out>/eval/` (tokenizer_eval.json, reconstructions.png), `<out>/wm_eval/`
+(world_model_eval.json, rollouts.png) and `<out>/plan_<tokenizer>/` (planning.json,
+trajectories.png, candidates.png), with the summary table in `<out>/table.md`.
 """
 
 from __future__ import annotations
@@ -52,13 +56,20 @@ def main(argv=None) -> int:
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--pairs", type=int, default=64, help="start/goal pairs for planning")
+    p.add_argument("--population", type=int, default=80, help="CEM candidates (paper: 80)")
+    p.add_argument("--rollouts", type=int, default=3, help="rollouts per candidate (paper: 3)")
+    p.add_argument("--closed-loop-episodes", type=int, default=64)
+    p.add_argument("--closed-loop-steps", type=int, default=32)
     p.add_argument("--deadline", type=float, default=None, help="seconds; skip later stages")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
 
     from wmplan.data.collect import collect
+    from wmplan.eval.planning import evaluate_planning
     from wmplan.eval.tokenizer import evaluate_tokenizers
     from wmplan.eval.world_model import evaluate_world_models
+    from wmplan.planning.agent import AgentConfig
     from wmplan.tokenizers import registry
     from wmplan.train.tokenizer import TokenizerRun, train_tokenizer
     from wmplan.train.world_model import WorldModelRun, train_world_model
@@ -129,11 +140,42 @@ def main(argv=None) -> int:
             run_dir = out / f"wm_{name}"
             train_world_model(str(tokenizers[name]), str(train_data), str(run_dir), run,
                               progress=progress)  # fmt: skip
-            wm_runs.append(str(run_dir))
+            wm_runs.append((name, str(run_dir)))
     if wm_runs and time_left("evaluating world models on held-out layouts"):
-        report = evaluate_world_models(wm_runs, str(eval_data), str(out / "wm_eval"))
+        runs = [d for _, d in wm_runs]
+        report = evaluate_world_models(runs, str(eval_data), str(out / "wm_eval"))
         for m in report["results"]:
             print(json.dumps({k: v for k, v in m.items() if k != "run"}), flush=True)
+
+    agent_config = AgentConfig(
+        population=args.population, elites=min(5, args.population), rollouts=args.rollouts
+    )
+    rows = []
+    for name, run_dir in wm_runs:
+        if not time_left(f"planning with the {name} world model"):
+            break
+        r = evaluate_planning(
+            run_dir, str(eval_data), str(out / f"plan_{name}"), config=agent_config,
+            pairs=args.pairs, closed_loop_episodes=args.closed_loop_episodes,
+            closed_loop_steps=args.closed_loop_steps, seed=args.seed,
+        )  # fmt: skip
+        rows.append((name, r))
+    if rows:
+        table = [
+            "| tokenizer | tokens/frame | ATE (m) | RPE (m) | closed-loop success | "
+            "plan latency (ms) |",
+            "|---|---:|---:|---:|---:|---:|",
+        ]
+        for name, r in rows:
+            cl = r["closed_loop"]
+            success = f"{cl['success_rate']:.2f}" if cl else "—"
+            table.append(
+                f"| {name} | {r['num_tokens']} | {r['ate']:.3f} | {r['rpe']:.3f} | {success} | "
+                f"{r['plan_latency']['median_s'] * 1e3:.1f} |"
+            )
+        text = "\n".join(table) + f"\n\ndevice: {rows[0][1]['device']}\n"
+        (out / "table.md").write_text(text)
+        print(text, flush=True)
     print(f"== done in {time.monotonic() - t0:.0f} s", flush=True)
     return 0
 

@@ -1,0 +1,247 @@
+"""Planning evaluation with the NWM protocol (CompACT Sec. H, Tab. 4) and closed loop.
+
+Open-loop trajectory planning (NWM / CompACT): on held-out trajectories take a start frame t
+(with its τ - 1 predecessors as history) and the goal frame t + H (H = 8); plan one H-step
+trajectory with CEM from the start observation toward the goal observation; integrate the
+planned waypoint deltas into poses in the start frame and compare them with the true poses
+of frames t + 1 .. t + H expressed in the same frame:
+
+* ATE: translation RMSE over the H + 1 poses (the start included), no alignment (evo's APE);
+* RPE: translation RMSE of the pose-to-pose increments with delta = 1 frame (evo's RPE);
+
+both through `wmplan.eval.metrics.ate` / `rpe`. All start/goal pairs are planned at once
+(`jax.vmap` of `Agent.act_with`); the plan latency is the median wall time of one jitted
+`agent.act` (batch 1, compile excluded).
+
+Closed loop (`wmplan.planning.mpc.closed_loop`): reset held-out nav episodes, re-plan every
+step, report the success rate (goal within `tolerance` metres) and steps to success.
+
+Pictures: planned vs true trajectories, and the predicted final frames of the best and the
+worst candidate of a plan (CompACT Fig. 9) next to the start and goal frames.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pathlib
+import time
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from wmplan.data.format import Dataset
+from wmplan.data.loader import WindowLoader
+from wmplan.eval.metrics import ate, rpe
+from wmplan.eval.plots import save_image_grid
+from wmplan.planning import mpc
+from wmplan.planning.agent import Agent, AgentConfig, AgentState
+from wmplan.planning.parametrize import integrate_actions
+
+
+def relative_poses(poses: np.ndarray) -> np.ndarray:
+    """Poses f32 [..., T, 3] (world x, y, yaw) -> the same poses in the frame of pose 0."""
+    p = np.asarray(poses, np.float64)
+    d = p[..., :2] - p[..., :1, :2]
+    c, s = np.cos(p[..., :1, 2]), np.sin(p[..., :1, 2])
+    x = c * d[..., 0] + s * d[..., 1]
+    y = -s * d[..., 0] + c * d[..., 1]
+    yaw = np.angle(np.exp(1j * (p[..., 2] - p[..., :1, 2])))
+    return np.stack([x, y, yaw], -1).astype(np.float32)
+
+
+def _pairs(data: Dataset, context: int, horizon: int, count: int, seed: int):
+    kw = dict(context=context, horizon=horizon, seed=seed, keys=("image", "pose"), prefetch=0)
+    n = min(count, WindowLoader(data, batch_size=1, **kw).num_windows)
+    return next(iter(WindowLoader(data, batch_size=n, drop_remainder=False, **kw).epoch(0)))
+
+
+def _start_states(agent: Agent, frames: jax.Array, goal_frames: jax.Array):
+    """(AgentStates whose history holds frames[:, :τ-1] (the last frame is `act`'s obs),
+    the tokens of all τ frames i32 [B, τ, N])."""
+    tok_params, _ = agent.params
+    b, tau = frames.shape[:2]
+    tokens = agent.tokenizer.encode(tok_params, frames.reshape(-1, *frames.shape[2:]))
+    tokens = tokens.reshape(b, tau, -1)  # i32 [B, τ, N]
+    history = jnp.concatenate([tokens[:, :1], tokens[:, :-1]], axis=1)  # act drops the first
+    goal = agent.tokenizer.encode(tok_params, goal_frames)  # i32 [B, N]
+    mean = jnp.broadcast_to(agent.cem_params.init_mean, (b, *agent.cem_params.init_mean.shape))
+    state = AgentState(history=history, goal=goal, mean=mean, step=jnp.zeros((b,), jnp.int32))
+    return state, tokens
+
+
+def plan_trajectories(
+    agent: Agent, data: Dataset, *, pairs: int = 64, seed: int = 0
+) -> dict[str, np.ndarray]:
+    """Plans every start/goal pair at once; returns arrays (see `evaluate_planning`)."""
+    h = agent.config.horizon
+    tau = agent.world_model.context
+    w = _pairs(data, tau, h, pairs, seed)
+    images = jnp.asarray(w["image"])  # u8 [B, τ + H, S, S, 3]
+    start_obs, goal_obs = images[:, tau - 1], images[:, tau - 1 + h]
+    states, history = _start_states(agent, images[:, :tau], goal_obs)
+    keys = jax.random.split(jax.random.key(seed), images.shape[0])
+    act = jax.jit(jax.vmap(agent.act_with, in_axes=(None, 0, 0, None, 0)))
+    _, _, info = act(agent.params, states, start_obs, None, keys)
+    planned = integrate_actions(info["plan"])  # f32 [B, H, 3] in the start frame
+    zero = jnp.zeros_like(planned[:, :1])
+    pred = np.asarray(jnp.concatenate([zero, planned], axis=1))  # [B, H + 1, 3]
+    truth = relative_poses(w["pose"][:, tau - 1 :])  # [B, H + 1, 3]
+    return {
+        "pred": pred,
+        "truth": truth,
+        "ate": np.asarray(ate(pred, truth)),
+        "rpe": np.asarray(rpe(pred, truth)),
+        "start_obs": np.asarray(start_obs),
+        "goal_obs": np.asarray(goal_obs),
+        "candidates": np.asarray(info["candidates"]),
+        "candidate_costs": np.asarray(info["candidate_costs"]),
+        "history": np.asarray(history),  # i32 [B, τ, N]: what the plan was made from
+        "all_nonfinite": np.asarray(info["all_nonfinite"]),
+    }
+
+
+def plan_latency(agent: Agent, obs: np.ndarray, goal: np.ndarray, repeats: int = 20) -> dict:
+    """Median wall time of one `agent.act` (jitted, batch 1) after a compile call."""
+    state = agent.init(obs, goal)
+    key = jax.random.key(0)
+    t0 = time.perf_counter()
+    jax.block_until_ready(agent.act(state, obs, None, key))
+    compile_s = time.perf_counter() - t0
+    times = []
+    for i in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(agent.act(state, obs, None, jax.random.fold_in(key, i)))
+        times.append(time.perf_counter() - t0)
+    return {"median_s": float(np.median(times)), "compile_s": compile_s, "repeats": repeats}
+
+
+def _candidate_frames(agent: Agent, result: dict, index: int, key: jax.Array) -> np.ndarray:
+    """Predicted final frames (decoded) of the best and the worst candidate of pair `index`."""
+    tok_params, wm_params = agent.params
+    costs = result["candidate_costs"][index]
+    finite = np.where(np.isfinite(costs), costs, -np.inf)
+    picks = [int(np.argmin(costs)), int(np.argmax(finite))]
+    cands = jnp.asarray(result["candidates"][index][picks])  # [2, *S]
+    actions = agent.parametrization.to_actions(cands)  # [2, H, A]
+    history = jnp.broadcast_to(result["history"][index], (2, *result["history"].shape[1:]))
+    tokens = agent.world_model.rollout(wm_params, history, actions, key)[:, -1]  # [2, N]
+    kwargs = {} if agent.config.decode_steps is None else {"steps": agent.config.decode_steps}
+    return np.asarray(agent.tokenizer.decode(tok_params, tokens, key, **kwargs))
+
+
+def _plot_trajectories(result: dict, path: pathlib.Path, count: int = 8) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = min(count, len(result["pred"]))
+    fig, axes = plt.subplots(1, n, figsize=(2.2 * n, 2.4), squeeze=False)
+    for i, ax in enumerate(axes[0]):
+        t, p = result["truth"][i], result["pred"][i]
+        ax.plot(t[:, 0], t[:, 1], "o-", ms=2, color="k", label="true")
+        ax.plot(p[:, 0], p[:, 1], "o-", ms=2, color="tab:red", label="planned")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title(f"ATE {result['ate'][i]:.2f} m", fontsize=8)
+        ax.tick_params(labelsize=6)
+    axes[0][0].legend(fontsize=6)
+    fig.tight_layout()
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=120)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def evaluate_planning(
+    wm_run: str,
+    data: str,
+    out: str | None = None,
+    *,
+    config: AgentConfig | None = None,
+    pairs: int = 64,
+    closed_loop_episodes: int = 0,
+    closed_loop_steps: int = 32,
+    env_overrides: dict[str, Any] | None = None,
+    latency_repeats: int = 20,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """NWM-protocol planning (ATE, RPE), plan latency and optional closed-loop success.
+
+    Args:
+      wm_run: a nav world-model run directory (`wmplan train world-model --kind nav`).
+      data: held-out nav dataset with `image` and `pose` observations.
+      out: folder for planning.json, trajectories.png and candidates.png (None: no files).
+      config: the agent's planner config (default: the paper's N 80, K 5, I 1, M 3, H 8).
+      pairs: start/goal pairs (windows of τ + H frames).
+      closed_loop_episodes: held-out MJX episodes to run closed loop (0 = skip).
+      closed_loop_steps: steps per closed-loop episode.
+      env_overrides: nav env overrides for the closed loop (image size is set to match).
+      latency_repeats: timed `act` calls.
+      seed: picks windows, planning keys and episodes.
+
+    Returns:
+      {"ate", "rpe" (means, metres), "ate_per_pair", "rpe_per_pair", "plan_latency",
+      "closed_loop" (or None), "config"}.
+    """
+    agent = Agent.from_run(wm_run, config)
+    ds = Dataset(data)
+    result = plan_trajectories(agent, ds, pairs=pairs, seed=seed)
+    latency = plan_latency(
+        agent, result["start_obs"][0], result["goal_obs"][0], repeats=latency_repeats
+    )
+    report: dict[str, Any] = {
+        "run": str(wm_run),
+        "device": jax.devices()[0].device_kind,
+        "pairs": int(len(result["ate"])),
+        "ate": float(np.mean(result["ate"])),
+        "rpe": float(np.mean(result["rpe"])),
+        "ate_per_pair": [float(x) for x in result["ate"]],
+        "rpe_per_pair": [float(x) for x in result["rpe"]],
+        "all_nonfinite_pairs": int(np.sum(result["all_nonfinite"])),
+        "plan_latency": latency,
+        "num_tokens": int(agent.num_tokens),
+        "config": {k: getattr(agent.config, k) for k in ("population", "elites", "iterations",
+                                                          "rollouts", "horizon", "cost")},
+        "closed_loop": None,
+    }  # fmt: skip
+    if closed_loop_episodes:
+        from wmplan.envs import registry as env_registry
+
+        overrides = {"image_size": agent.image_size, "layout_split": "heldout"}
+        env = env_registry.make("nav", **{**overrides, **(env_overrides or {})})
+        t0 = time.perf_counter()
+        m = mpc.closed_loop(
+            env, agent, jax.random.key(seed + 1), episodes=closed_loop_episodes,
+            max_steps=closed_loop_steps,
+        )  # fmt: skip
+        m = jax.device_get(m)
+        wall = time.perf_counter() - t0
+        steps = np.asarray(m["steps_to_success"])
+        reached = steps[steps >= 0]
+        start_dist = np.linalg.norm(m["poses"][:, 0, :2] - m["goal"][:, :2], axis=-1)
+        report["closed_loop"] = {
+            "episodes": closed_loop_episodes,
+            "max_steps": closed_loop_steps,
+            "success_rate": float(np.mean(m["success"])),
+            "mean_steps_to_success": float(reached.mean()) if reached.size else None,
+            "final_dist": float(np.mean(m["final_dist"])),
+            "start_dist": float(np.mean(start_dist)),
+            "wall_s_incl_compile": wall,
+        }  # fmt: skip
+    if out is not None:
+        out_dir = pathlib.Path(out)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        tmp = out_dir / "planning.json.tmp"
+        tmp.write_text(json.dumps(report, indent=1))
+        os.replace(tmp, out_dir / "planning.json")
+        _plot_trajectories(result, out_dir / "trajectories.png")
+        rows = []
+        for i in range(min(4, len(result["ate"]))):
+            best_worst = _candidate_frames(agent, result, i, jax.random.key(seed + 2 + i))
+            rows.append(np.stack([result["start_obs"][i], result["goal_obs"][i], *best_worst]))
+        labels = ["start", "goal", "best cand.", "worst cand."]
+        save_image_grid(np.stack(rows), out_dir / "candidates.png", scale=2, labels=labels)
+    return report
