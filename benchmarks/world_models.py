@@ -9,8 +9,10 @@ batch, it times (compile excluded and reported separately; medians over `--repea
 
 Token counts 8/16 use the compact vocabulary (FSQ 8,8,8,5,5,5 = 64,000 ids); 64/256 the
 target tokenizer's (8,5,5,5 = 1,000 ids), as in the papers' comparison. Each entry also
-records XLA's FLOP count of the compiled call, so the achieved FLOP/s can be set against the
-device's peak. Weights are random (speed does not depend on them).
+records the call's FLOP count from XLA's cost analysis, so the achieved FLOP/s can be set
+against the device's peak. XLA counts a loop body once, whatever its trip count, so the
+rollout's count is assembled from loop-free pieces (see `_rollout_flops`). Weights are random
+(speed does not depend on them).
 
     python -m benchmarks.world_models --presets small paper --out benchmarks/results/wm.json
 """
@@ -41,6 +43,38 @@ def _flops(fn, *args) -> float | None:
         return None
 
 
+def _rollout_flops(
+    wm, params, history, actions, key, steps: int, step1: float | None
+) -> float | None:
+    """FLOPs of `rollout(params, history, actions, key)` with `steps` unmasking steps.
+
+    XLA's cost analysis counts a `scan`/`fori_loop` body once, so the compiled rollout's own
+    count misses its H frames (nav) or windows (manip) times `steps` iterations. It is summed
+    here from calls with one unmasking step and no loop of more than one trip:
+      nav: H * (hist + steps * (step1 - hist)), step1 = `step(steps=1)` (its count, given),
+        hist = the history K/V encoding (`history_cache`), done once per frame;
+      manip: steps * (K * window1(w) + window1(R)) for H = K w + R, window1(h) = `rollout` of
+        h <= w frames with one step (one block-causal pass).
+    """
+    horizon = actions.shape[1]
+    if hasattr(wm, "history_cache"):
+        hist = _flops(jax.jit(wm.history_cache), params, history)
+        if hist is None or step1 is None:
+            return None
+        return horizon * (hist + steps * (step1 - hist))
+
+    window1 = jax.jit(lambda p, c, u, k: wm.rollout(p, c, u, k, steps=1))
+    full, rest = divmod(horizon, wm.horizon)
+    total = 0.0
+    for count, h in ((full, wm.horizon), (int(rest > 0), rest)):
+        if count:
+            f = _flops(window1, params, history, actions[:, :h], key)
+            if f is None:
+                return None
+            total += count * f
+    return steps * total
+
+
 def bench(kind: str, preset: str, tokens: int, batch: int, horizon: int, repeats: int) -> dict:
     vocab = dict(COMPACT if tokens <= 16 else TARGET)
     if kind == "manip":
@@ -60,13 +94,16 @@ def bench(kind: str, preset: str, tokens: int, batch: int, horizon: int, repeats
         "vocab_size": wm.vocab_size,
         "batch": batch,
         "horizon": horizon,
-        "decode_steps": int(wm.config.decode_steps),
+        # nav: None means N // 2 (num_decode_steps); manip: always an int
+        "decode_steps": int(getattr(wm.config, "num_decode_steps", wm.config.decode_steps)),
         "params": int(sum(x.size for x in jax.tree.leaves(params))),
     }
     out["step1"] = time_fn(step1, params, history, actions[:, 0], key, repeats=repeats)
     out["step1"]["flops"] = _flops(step1, params, history, actions[:, 0], key)
     out["rollout"] = time_fn(rollout, params, history, actions, key, repeats=repeats)
-    out["rollout"]["flops"] = _flops(rollout, params, history, actions, key)
+    out["rollout"]["flops"] = _rollout_flops(
+        wm, params, history, actions, key, out["decode_steps"], out["step1"]["flops"]
+    )
     for name in ("step1", "rollout"):
         f = out[name]["flops"]
         out[name]["tflops_per_s"] = f / out[name]["median_s"] / 1e12 if f else None

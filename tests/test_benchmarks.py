@@ -4,6 +4,7 @@ import json
 
 from benchmarks import envs as env_bench
 from benchmarks import tokenizers as tok_bench
+from benchmarks import world_models as wm_bench
 
 
 def test_env_benchmark_smoke(tmp_path):
@@ -51,3 +52,21 @@ def test_tokenizer_benchmark_smoke(tmp_path):
     assert kinds == [("target", 64), ("compact", 8)]
     assert all(r["encode"]["images_per_s"] > 0 for r in report["results"])
     assert report["results"][1]["decode"]["steps"] == 2
+
+
+def test_world_model_benchmark_smoke(tmp_path):
+    out = tmp_path / "wm.json"
+    argv = ["--kinds", "nav", "manip", "--presets", "tiny", "--tokens", "8", "--batches", "1"]
+    report = wm_bench.main([*argv, "--horizon", "2", "--repeats", "1", "--out", str(out)])
+    assert json.loads(out.read_text()) == report
+    assert [(r["kind"], r["num_tokens"], r["batch"]) for r in report["results"]] == [
+        ("nav", 8, 1),
+        ("manip", 8, 1),
+    ]
+    for r in report["results"]:
+        assert r["vocab_size"] == 64000 and r["decode_steps"] == 4 and r["params"] > 0
+        for name in ("step1", "rollout"):
+            assert r[name]["median_s"] > 0 and r[name]["compile_s"] > 0, name
+        # 2 frames x 4 unmasking steps ~ 8 single-step calls; XLA's own count of the compiled
+        # rollout is ~1-2 of them (each loop body counted once), which this would catch
+        assert r["rollout"]["flops"] > 2 * r["horizon"] * r["step1"]["flops"], r["kind"]

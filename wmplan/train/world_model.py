@@ -220,7 +220,7 @@ def train_world_model(
             if k not in ("kind", "preset", "overrides")
         },
     }
-    _, history = fit(
+    state, history = fit(
         init_fn=wm.init,
         loss_fn=wm.loss,
         batches=_Batches(loader, wm),
@@ -234,5 +234,7 @@ def train_world_model(
         progress=progress,
         allow_config_diff=("run.log_every",),
     )
-    wm, params, _, _ = load_world_model(out)
+    # What `load_world_model(out)` would restore, without reading the tokenizer and the
+    # checkpoint back from disk.
+    params = state.ema_params if state.ema_params is not None else state.params
     return wm, params, history

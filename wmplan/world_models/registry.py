@@ -68,7 +68,7 @@ def tokenizer_fields(kind: str, tokenizer: Any, action_dim: int) -> dict[str, An
 
 
 def for_tokenizer(
-    kind: str, preset: str, tokenizer: Any, action_dim: int, **overrides: Any
+    kind: str, preset: str, tokenizer: Any, action_dim: int, /, **overrides: Any
 ) -> WorldModel:
     """A world model whose token count, vocabulary (and FSQ levels) match `tokenizer`.
 
