@@ -14,10 +14,12 @@ JAX build), because everything an update depends on is a function of the step:
   iterator. An iterator is accepted but is *not* rewound or skipped on resume (the caller owns
   its position; save it through `CheckpointManager.save(extra=...)` if needed).
 
-Sharding (a later issue) plugs into `fit` only: `state_shardings` below becomes the sharding
-tree of the state (e.g. replicated or FSDP `NamedSharding`s), the batch gets a data-parallel
-`NamedSharding`, and both go to `jax.jit(..., in_shardings=..., out_shardings=...)` and to the
-abstract tree that checkpoints restore into. `train_step` itself does not change.
+Sharding plugs into `fit` only (`fit(..., mesh=make_mesh(), fsdp=...)`, see
+`wmplan.train.sharding` and docs/scaling.md): `state_shardings` becomes the sharding tree of
+the state (replicated or FSDP `NamedSharding`s), each batch is split over the mesh's data axis,
+and both go to `jax.jit(..., in_shardings=..., out_shardings=...)` and to the abstract tree that
+checkpoints restore into (so a run resumes on another device count). `train_step` itself does
+not change. Without a mesh everything stays on the first local device, as before.
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ from tqdm.auto import tqdm
 from wmplan.train.checkpoint import CheckpointManager, _atomic_write_text, normalize_config
 from wmplan.train.logging import MetricsLog, tensorboard_writer
 from wmplan.train.optim import OptimConfig, make_optimizer, make_schedule
+from wmplan.train.sharding import jit_sharded_step, shard_batch, state_sharding
 from wmplan.train.state import TrainState
 
 __all__ = ["fit", "train_step"]
@@ -156,6 +159,8 @@ def fit(
     allow_config_diff: Iterable[str] = (),
     tensorboard: bool = True,
     trainable: Callable[[Any], Any] | None = None,
+    mesh: jax.sharding.Mesh | None = None,
+    fsdp: bool = False,
 ) -> tuple[TrainState, list[dict[str, Any]]]:
     """Trains until `state.step == steps`, resuming from the latest checkpoint in `out`.
 
@@ -200,6 +205,11 @@ def fit(
         tensorboard: also write TensorBoard events when tensorboardX is importable.
         trainable: optional `params -> bool pytree`; leaves marked False are frozen (their
             updates are zeroed, so weight decay cannot shrink them either).
+        mesh: a 1-D mesh (`wmplan.train.sharding.make_mesh`) to train data-parallel over its
+            devices: each batch (this process's slice, on several hosts) is split over its
+            axis, so its size must be a multiple of the (local) device count. None: one device.
+        fsdp: with `mesh`, also split large parameters (and their optimizer state) over the
+            devices (`sharding.param_sharding(fsdp=True)`).
 
     Returns:
         `(state, history)`: the state after `steps` updates and the run's records (those of
@@ -232,6 +242,10 @@ def fit(
     if isinstance(allow_config_diff, str):
         raise ValueError("allow_config_diff: expected a collection of dotted paths, got a str")
     allow = tuple(allow_config_diff)
+    if mesh is not None and not isinstance(mesh, jax.sharding.Mesh):
+        raise ValueError(f"mesh: expected a jax.sharding.Mesh or None, got {type(mesh).__name__}")
+    if not isinstance(fsdp, bool) or (fsdp and mesh is None):
+        raise ValueError(f"fsdp: expected a bool, and True only with a mesh, got {fsdp!r}")
     get_batch = _batch_source(batches)
     run_config = {**user_config, "fit": {"seed": seed, "optim": dataclasses.asdict(optim)}}
 
@@ -244,10 +258,13 @@ def fit(
     def init_state(k_init: jax.Array, k_state: jax.Array) -> TrainState:
         return TrainState.create(init_fn(k_init), tx, k_state, ema=optim.ema_decay is not None)
 
-    # Shapes first; sharding plugs in here (a tree of shardings like `abstract`).
+    # Shapes first, then a sharding per leaf (the first device, or the mesh rule).
     abstract = jax.eval_shape(init_state, init_key, state_key)
-    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
-    state_shardings = jax.tree.map(lambda _: device, abstract)
+    if mesh is None:
+        device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+        state_shardings = jax.tree.map(lambda _: device, abstract)
+    else:
+        state_shardings = state_sharding(abstract, mesh, fsdp=fsdp)
     abstract = jax.tree.map(
         lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract, state_shardings
     )
@@ -295,6 +312,7 @@ def fit(
                 run_config=run_config,
                 log=log,
                 tb=tb,
+                mesh=mesh,
             )
         finally:
             log.close()
@@ -326,11 +344,19 @@ def _run(
     run_config,
     log,
     tb,
+    mesh,
 ) -> TrainState:
     """The host loop of `fit` from `start` to `steps` (arguments as there)."""
     step_fn = functools.partial(train_step, tx=tx, loss_fn=loss_fn, ema_decay=ema_decay)
-    jitted = jax.jit(step_fn, donate_argnums=0, out_shardings=(state_shardings, None))
-    batch = get_batch(start)
+    if mesh is None:
+        put = lambda b: b  # noqa: E731
+        jitted = jax.jit(step_fn, donate_argnums=0, out_shardings=(state_shardings, None))
+    else:
+        put = functools.partial(shard_batch, mesh=mesh)
+    batch = put(get_batch(start))
+    if mesh is not None:
+        batch_shardings = jax.tree.map(lambda x: x.sharding, batch)
+        jitted = jit_sharded_step(step_fn, mesh, state_shardings, batch_shardings)
     examples = _examples(batch)
     t = time.perf_counter()
     # AOT: compiled once for these shapes; a batch of other shapes raises instead of
@@ -344,7 +370,7 @@ def _run(
     try:
         for s in range(start, steps):
             if s > start:
-                batch = get_batch(s)
+                batch = put(get_batch(s))
             try:
                 state, metrics = compiled(state, batch)
             except TypeError as e:
