@@ -211,3 +211,119 @@ def test_decode_bad_arguments():
         maskgit.decode(key, stub, init, mask_id=_MASK, num_steps=2, temperature=jnp.ones(3))
     with pytest.raises(ValueError, match="tokens_to_logits"):
         maskgit.decode(key, lambda t: jnp.zeros((_B, _V)), init, mask_id=_MASK, num_steps=2)
+
+
+# -- categorical sampler (inverse CDF, 2 uniforms per position) -------------------------------
+def _chi_square(samples: np.ndarray, probs: np.ndarray) -> tuple[float, int]:
+    """Pearson statistic of integer `samples` against `probs` [V], over ids of positive mass."""
+    counts = np.bincount(samples.ravel(), minlength=probs.size)
+    keep = probs > 0
+    assert counts[~keep].sum() == 0, "a zero-probability (-inf logit) id was sampled"
+    expected = probs[keep] * samples.size
+    return float(np.sum((counts[keep] - expected) ** 2 / expected)), int(keep.sum()) - 1
+
+
+def _chi_bound(df: int) -> float:
+    return df + 6.0 * math.sqrt(2.0 * df)  # ~6 sigma: the seeds are fixed, this is not flaky
+
+
+_sample = jax.jit(maskgit.sample_categorical)
+
+
+@pytest.mark.parametrize("vocab", [5, 37, 1000])  # one block; padded blocks; many blocks
+def test_sample_categorical_matches_softmax(vocab):
+    rng = np.random.default_rng(vocab)
+    logits = (2.0 * rng.standard_normal(vocab)).astype(np.float32)
+    if vocab > 8:  # a sparse row: few finite ids spread over the blocks, first and last too
+        finite = np.zeros(vocab, bool)
+        finite[[0, 3, vocab // 3, vocab // 2 + 1, vocab - 2, vocab - 1]] = True
+        logits[~finite] = -np.inf
+    else:
+        logits[2] = -np.inf
+    draws = 20_000
+    # Per-row temperatures in one call: 10k rows at T = 1, 10k at T = 0.5 (and all at T = 1,
+    # which takes the shared-normaliser branch).
+    temps = np.repeat(np.float32([1.0, 0.5]), draws // 2)
+    batch = jnp.broadcast_to(jnp.asarray(logits), (draws, vocab))
+    mixed = np.asarray(_sample(jax.random.key(11), batch, temps))
+    ones = np.asarray(_sample(jax.random.key(12), batch, 1.0))
+    assert mixed.dtype == np.int32 and mixed.shape == (draws,)
+    for samples, temp in ((mixed[: draws // 2], 1.0), (mixed[draws // 2 :], 0.5), (ones, 1.0)):
+        probs = np.asarray(jax.nn.softmax(jnp.asarray(logits) / temp), np.float64)
+        stat, df = _chi_square(samples, probs)
+        assert stat < _chi_bound(df), (temp, stat, df)
+    # The test has power: the T = 0.5 draws do not pass for T = 1.
+    stat, df = _chi_square(mixed[draws // 2 :], np.asarray(jax.nn.softmax(logits), np.float64))
+    assert stat > 10 * _chi_bound(df)
+
+
+def test_sample_categorical_greedy_rows_are_first_argmax():
+    rng = np.random.default_rng(13)
+    logits = rng.standard_normal((6, 300)).astype(np.float32)
+    logits[1, [17, 250]] = 9.0  # a tie across blocks: the first index wins, as np.argmax
+    logits[2, :] = -np.inf
+    logits[2, 123] = -5.0
+    temps = np.float32([0.0, 0.0, 0.0, 1.0, -1.0, 0.0])  # T <= 0 is greedy
+    out = np.asarray(_sample(jax.random.key(14), logits, temps))
+    greedy = temps <= 0
+    np.testing.assert_array_equal(out[greedy], np.argmax(logits, -1)[greedy])
+    assert out[1] == 17 and out[2] == 123
+
+
+def test_sample_categorical_never_draws_neg_inf():
+    # Uniforms at the edges of [0, 1): a naive inverse CDF lands on the -inf ids after the last
+    # finite one (u * total rounding to the total) or before the first (u = 0).
+    vocab = 100  # blocks of 16: ids 96..99 share a block with 12 padding ids
+    logits = np.full((5, vocab), -np.inf, np.float32)
+    logits[0, [40, 41]] = [0.0, -80.0]  # second id of mass ~e^-80: rounds away in sums
+    logits[1, 97] = 3.0
+    logits[2, [5, 60]] = [1e4, -1e4]
+    logits[3, :50] = 0.0
+    logits[4, 50:] = np.linspace(0.0, 1.0, 50)
+    below_one = np.nextafter(np.float32(1.0), np.float32(0.0))
+    for u in (0.0, 0.5, below_one):
+        for temp in (1.0, 0.3, 7.0, 1e-42):  # 1/T overflows f32 for the last
+            u_row = jnp.full((5,), u, jnp.float32)
+            out, _ = maskgit._categorical_from_uniforms(
+                jnp.asarray(logits), jnp.full((5,), temp), u_row, u_row
+            )
+            out = np.asarray(out)
+            assert np.all(np.isfinite(logits[np.arange(5), out])), (u, temp, out)
+    key_out = np.asarray(_sample(jax.random.key(15), jnp.tile(jnp.asarray(logits), (400, 1)), 1.0))
+    assert np.all(np.isfinite(np.tile(logits, (400, 1))[np.arange(2000), key_out]))
+
+
+def test_decode_distribution_and_per_row_temperature():
+    # One step from all-mask samples every position once: the tokens are categorical draws
+    # from softmax(logits / T) with the mask id (0, inside the vocabulary) excluded, at each
+    # row's own temperature; row 0 (T = 0) is the argmax whatever the key.
+    mask_id, vocab, rows, n = 0, 6, 4000, 4
+    logits = np.float32([3.0, 0.5, -1.0, 1.0, 0.0, -np.inf])
+    table = jnp.broadcast_to(jnp.asarray(logits), (rows, n, vocab))
+    temps = np.concatenate([[0.0], np.full(rows // 2 - 1, 1.0), np.full(rows // 2, 2.0)])
+
+    @jax.jit
+    def run(key):
+        return maskgit.decode(
+            key,
+            lambda tok: table + 0.0 * tok[..., None],
+            jnp.full((rows, n), mask_id, jnp.int32),
+            mask_id=mask_id,
+            num_steps=1,
+            temperature=jnp.asarray(temps, jnp.float32),
+            choice_temperature=0.0,
+            return_state=True,
+        )
+
+    tokens, state = run(jax.random.key(16))
+    tokens = np.asarray(tokens)
+    assert np.all(tokens[0] == 3)  # argmax (1.0) once the mask id's 3.0 is excluded
+    masked = logits.copy()
+    masked[mask_id] = -np.inf
+    for part, temp in ((tokens[1 : rows // 2], 1.0), (tokens[rows // 2 :], 2.0)):
+        probs = np.asarray(jax.nn.softmax(jnp.asarray(masked) / temp), np.float64)
+        stat, df = _chi_square(part, probs)
+        assert stat < _chi_bound(df), (temp, stat, df)
+    # Without choice noise the confidence is the untempered log-probability of the sample.
+    logp = np.asarray(jax.nn.log_softmax(jnp.asarray(masked)))
+    np.testing.assert_allclose(state.confidence, logp[tokens], rtol=1e-5, atol=1e-5)
