@@ -1,0 +1,61 @@
+"""NWM-protocol planning evaluation: relative poses, the report, ATE/RPE against a hand
+computation, and the pictures — on the session's tiny nav world model."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from tests.data.test_tokens import tiny_world
+from tests.train.test_world_model_training import trained_run
+from wmplan.eval.metrics import ate, rpe
+from wmplan.eval.planning import evaluate_planning, relative_poses
+from wmplan.planning.agent import AgentConfig
+
+
+def test_relative_poses_puts_the_start_at_the_origin_facing_x():
+    # start at (1, 2) facing +y; then 1 m ahead (to (1, 3)) and 1 m to its right (to (2, 3))
+    poses = np.array([[1.0, 2.0, np.pi / 2], [1.0, 3.0, np.pi / 2], [2.0, 3.0, np.pi]])
+    rel = relative_poses(poses)
+    np.testing.assert_allclose(rel[0], [0.0, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(rel[1], [1.0, 0.0, 0.0], atol=1e-6)
+    np.testing.assert_allclose(rel[2], [1.0, -1.0, np.pi / 2], atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def planned(tmp_path_factory):
+    world = tiny_world(tmp_path_factory)
+    run = trained_run(tmp_path_factory, "nav")
+    out = tmp_path_factory.mktemp("plan")
+    config = AgentConfig(horizon=4, population=6, elites=2, rollouts=2)
+    report = evaluate_planning(
+        str(run), world.heldout, str(out), config=config, pairs=8, latency_repeats=2
+    )
+    return report, out
+
+
+def test_report_is_consistent_and_written(planned):
+    report, out = planned
+    on_disk = json.loads((out / "planning.json").read_text())
+    assert on_disk == report
+    n = report["pairs"]
+    assert n >= 1 and len(report["ate_per_pair"]) == len(report["rpe_per_pair"]) == n
+    assert report["ate"] == pytest.approx(np.mean(report["ate_per_pair"]))
+    assert all(np.isfinite(x) and x >= 0 for x in report["ate_per_pair"] + report["rpe_per_pair"])
+    assert report["plan_latency"]["median_s"] > 0
+    assert report["config"]["horizon"] == 4 and report["config"]["population"] == 6
+    assert report["closed_loop"] is None
+    for name in ("trajectories.png", "candidates.png"):
+        assert Image.open(out / name).size[0] > 0
+
+
+def test_metrics_follow_evo_definitions():
+    # a planned path that overshoots a straight 1 m/step truth by 10 % every step
+    truth = np.stack([np.arange(5.0), np.zeros(5), np.zeros(5)], -1)[None]
+    pred = truth * np.array([1.1, 1.0, 1.0])
+    errors = 0.1 * np.arange(5.0)
+    assert float(ate(pred, truth)[0]) == pytest.approx(np.sqrt(np.mean(errors**2)), rel=1e-5)
+    assert float(rpe(pred, truth)[0]) == pytest.approx(0.1, rel=1e-5)
