@@ -20,7 +20,7 @@ from wmplan.data.tokens import TOKENS_KEY
 from wmplan.tokenizers import registry as tok_registry
 from wmplan.train.world_model import (
     WorldModelRun,
-    _Batches,
+    _batches,
     load_world_model,
     to_batch,
     train_world_model,
@@ -205,10 +205,10 @@ def test_batches_are_a_function_of_the_step(nav_run):
     wm = wm_registry.for_tokenizer("nav", "tiny", tok, ACTION_DIM)
     loader = WindowLoader(tokens, context=4, horizon=1, batch_size=4, seed=0, keys=(TOKENS_KEY,))
     assert loader.batches_per_epoch == 4
-    sequential = _Batches(loader, wm)
+    sequential = _batches(loader, wm)
     seen = [sequential(s) for s in range(6)]
     for s in (5, 2, 4, 0):  # random access, as on resume: each step gets the same batch
-        fresh = _Batches(loader, wm)(s)
+        fresh = _batches(loader, wm)(s)
         for k in seen[s]:
             np.testing.assert_array_equal(fresh[k], seen[s][k], err_msg=f"step {s} {k}")
     epoch1 = list(loader.epoch(1))

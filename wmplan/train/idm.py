@@ -34,10 +34,8 @@ from wmplan.data.format import Dataset
 from wmplan.data.loader import WindowLoader
 from wmplan.data.tokens import TOKENS_KEY, encode_dataset
 from wmplan.policies.idm import PRESETS, InverseDynamics, preset
-from wmplan.train.checkpoint import CheckpointManager
 from wmplan.train.loop import fit
-from wmplan.train.optim import OptimConfig, make_optimizer
-from wmplan.train.state import TrainState
+from wmplan.train.runs import StepBatches, check_positive_ints, optim_config, restore_params
 from wmplan.train.tokenizer import load_tokenizer
 
 
@@ -66,47 +64,14 @@ class IDMRun:
     def validate(self) -> None:
         if self.preset not in PRESETS:
             raise ValueError(f"preset must be one of {list(PRESETS)}, got {self.preset!r}")
-        for name in ("batch_size", "steps", "log_every", "ckpt_every", "frame_skip"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+        check_positive_ints(self, ("batch_size", "steps", "log_every", "ckpt_every", "frame_skip"))
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
-
-
-def _optim(run: IDMRun) -> OptimConfig:
-    return OptimConfig(
-        lr=run.lr,
-        weight_decay=run.weight_decay,
-        grad_clip=run.grad_clip,
-        warmup_steps=min(run.warmup_steps, run.steps // 10 + 1),
-        total_steps=run.steps,
-    )
 
 
 def to_batch(window: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     """A pair window (tokens i32 [B, 2, N], action f32 [B, 1, A]) -> the IDM's batch."""
     return {"tokens": window[TOKENS_KEY], "action": window["action"][:, 0]}
-
-
-class _Batches:
-    """`batches(step)` over a WindowLoader: epoch `step // E`, batch `step % E` of it (the
-    pattern of `wmplan.train.world_model._Batches`, with the IDM's `to_batch`)."""
-
-    def __init__(self, loader: WindowLoader):
-        self.loader = loader
-        self._epoch, self._next, self._it = None, 0, None
-
-    def __call__(self, step: int) -> dict[str, np.ndarray]:
-        epoch, index = divmod(step, self.loader.batches_per_epoch)
-        if epoch != self._epoch or index != self._next:
-            self._epoch, self._next, self._it = epoch, 0, iter(self.loader.epoch(epoch))
-        while self._next < index:  # only on resume: skip the batches already trained on
-            next(self._it)
-            self._next += 1
-        window = next(self._it)
-        self._next += 1
-        return to_batch(window)
 
 
 def _idm_config(spec: dict[str, Any]):
@@ -138,16 +103,7 @@ def load_idm(run_dir: str | pathlib.Path) -> tuple[InverseDynamics, dict[str, An
     if "idm" not in config:
         raise ValueError(f"run_dir: {run_dir} is not an IDM run (no 'idm' config)")
     idm = InverseDynamics(_idm_config(config["idm"]))
-    optim = OptimConfig(**config["fit"]["optim"])
-    tx = make_optimizer(optim)
-    k1, k2 = jax.random.split(jax.random.key(0))
-    abstract = jax.eval_shape(
-        lambda a, b: TrainState.create(idm.init(a), tx, b, ema=optim.ema_decay is not None), k1, k2
-    )
-    with CheckpointManager(run_dir / "checkpoints", create=False) as ckpt:
-        state = ckpt.restore(abstract)
-    params = state.ema_params if state.ema_params is not None else state.params
-    return idm, params
+    return idm, restore_params(run_dir, idm.init)
 
 
 def train_idm(
@@ -214,8 +170,8 @@ def train_idm(
     state, history = fit(
         init_fn=idm.init,
         loss_fn=idm.loss,
-        batches=_Batches(loader),
-        optim=_optim(run),
+        batches=StepBatches(loader, to_batch),
+        optim=optim_config(run),
         steps=run.steps if stop_at is None else min(stop_at, run.steps),
         out=out,
         config=config,

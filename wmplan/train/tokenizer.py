@@ -31,10 +31,8 @@ from tqdm.auto import tqdm
 
 from wmplan.data.format import Dataset
 from wmplan.tokenizers import registry as tok_registry
-from wmplan.train.checkpoint import CheckpointManager
 from wmplan.train.loop import fit
-from wmplan.train.optim import OptimConfig, make_optimizer
-from wmplan.train.state import TrainState
+from wmplan.train.runs import check_positive_ints, optim_config, restore_params
 
 
 def load_frames(path: str | pathlib.Path, *, key: str = "image", max_frames: int | None = None):
@@ -91,19 +89,7 @@ class TokenizerRun:
             raise ValueError(
                 "target_run: the compact tokenizer needs a trained target tokenizer run directory"
             )
-        for name in ("batch_size", "steps", "log_every", "ckpt_every"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-
-
-def _optim(run: TokenizerRun) -> OptimConfig:
-    return OptimConfig(
-        lr=run.lr,
-        weight_decay=run.weight_decay,
-        grad_clip=run.grad_clip,
-        warmup_steps=min(run.warmup_steps, run.steps // 10 + 1),
-        total_steps=run.steps,
-    )
+        check_positive_ints(self, ("batch_size", "steps", "log_every", "ckpt_every"))
 
 
 def make_from_config(config: dict[str, Any]):
@@ -117,19 +103,6 @@ def _trainable(tok) -> Any:
     if not hasattr(tok, "trainable_mask") or not tok.config.encoder.frozen:
         return None
     return lambda p: tok.trainable_mask({"compact": p})["compact"]
-
-
-def _restore_params(run_dir: pathlib.Path, init_fn, trainable=None) -> Any:
-    config = json.loads((run_dir / "config.json").read_text())
-    optim = OptimConfig(**config["fit"]["optim"])
-    tx = make_optimizer(optim, trainable)
-    k1, k2 = jax.random.split(jax.random.key(0))
-    abstract = jax.eval_shape(
-        lambda a, b: TrainState.create(init_fn(a), tx, b, ema=optim.ema_decay is not None), k1, k2
-    )
-    with CheckpointManager(run_dir / "checkpoints", create=False) as ckpt:
-        state = ckpt.restore(abstract)
-    return state.ema_params if state.ema_params is not None else state.params
 
 
 def load_tokenizer(run_dir: str | pathlib.Path):
@@ -148,14 +121,14 @@ def load_tokenizer(run_dir: str | pathlib.Path):
     size = tok.image_size
     sample = jnp.zeros((1, size, size, 3), jnp.uint8)
     if config["tokenizer"]["kind"] == "target":
-        return tok, _restore_params(run_dir, lambda k: tok.init(k, sample))
+        return tok, restore_params(run_dir, lambda k: tok.init(k, sample))
     target_tok, target_params = load_tokenizer(config["tokenizer"]["target_run"])
     if target_tok.config != tok.target.config:
         raise ValueError(
             f"target_run: the target tokenizer of {config['tokenizer']['target_run']} does "
             f"not match the compact tokenizer's target config"
         )
-    compact = _restore_params(run_dir, lambda k: tok.init(k, sample)["compact"], _trainable(tok))
+    compact = restore_params(run_dir, lambda k: tok.init(k, sample)["compact"], _trainable(tok))
     return tok, {"compact": compact, "target": target_params}
 
 
@@ -231,7 +204,7 @@ def train_tokenizer(
         init_fn=init_fn,
         loss_fn=loss_fn,
         batches=batches,
-        optim=_optim(run),
+        optim=optim_config(run),
         steps=run.steps if stop_at is None else min(stop_at, run.steps),
         out=out,
         config=config,

@@ -23,16 +23,13 @@ import json
 import pathlib
 from typing import Any
 
-import jax
 import numpy as np
 
 from wmplan.data.format import Dataset
 from wmplan.data.loader import WindowLoader
 from wmplan.data.tokens import TOKENS_KEY, encode_dataset
-from wmplan.train.checkpoint import CheckpointManager
 from wmplan.train.loop import fit
-from wmplan.train.optim import OptimConfig, make_optimizer
-from wmplan.train.state import TrainState
+from wmplan.train.runs import StepBatches, check_positive_ints, optim_config, restore_params
 from wmplan.train.tokenizer import load_tokenizer
 from wmplan.world_models import registry as wm_registry
 
@@ -67,22 +64,9 @@ class WorldModelRun:
             raise ValueError(
                 f"preset must be one of {list(wm_registry.PRESETS)}, got {self.preset!r}"
             )
-        for name in ("batch_size", "steps", "log_every", "ckpt_every", "frame_skip"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be an int >= 1, got {value!r}")
+        check_positive_ints(self, ("batch_size", "steps", "log_every", "ckpt_every", "frame_skip"))
         if not self.lr > 0:
             raise ValueError(f"lr must be > 0, got {self.lr}")
-
-
-def _optim(run: WorldModelRun) -> OptimConfig:
-    return OptimConfig(
-        lr=run.lr,
-        weight_decay=run.weight_decay,
-        grad_clip=run.grad_clip,
-        warmup_steps=min(run.warmup_steps, run.steps // 10 + 1),
-        total_steps=run.steps,
-    )
 
 
 def horizon_of(wm: Any) -> int:
@@ -95,7 +79,7 @@ def to_batch(wm: Any, window: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     batch: nav {"history", "action", "next"}; manip {"context", "actions", "future"}."""
     tokens, actions = window[TOKENS_KEY], window["action"]
     tau = wm.context
-    if horizon_of(wm) == 1 and not hasattr(wm.config, "horizon"):
+    if not hasattr(wm.config, "horizon"):  # nav
         return {
             "history": tokens[:, :tau],  # i32 [B, τ, N]
             "action": actions[:, tau - 1],  # f32 [B, A]: from frame t to t + 1
@@ -108,23 +92,9 @@ def to_batch(wm: Any, window: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     }
 
 
-class _Batches:
-    """`batches(step)` over a WindowLoader: epoch `step // E`, batch `step % E` of it."""
-
-    def __init__(self, loader: WindowLoader, wm: Any):
-        self.loader, self.wm = loader, wm
-        self._epoch, self._next, self._it = None, 0, None
-
-    def __call__(self, step: int) -> dict[str, np.ndarray]:
-        epoch, index = divmod(step, self.loader.batches_per_epoch)
-        if epoch != self._epoch or index != self._next:
-            self._epoch, self._next, self._it = epoch, 0, iter(self.loader.epoch(epoch))
-        while self._next < index:  # only on resume: skip the batches already trained on
-            next(self._it)
-            self._next += 1
-        window = next(self._it)
-        self._next += 1
-        return to_batch(self.wm, window)
+def _batches(loader: WindowLoader, wm: Any) -> StepBatches:
+    """Step-indexed model batches of `wm` over `loader` (exact resume)."""
+    return StepBatches(loader, lambda window: to_batch(wm, window))
 
 
 def make_from_config(config: dict[str, Any], tokenizer: Any, action_dim: int):
@@ -149,16 +119,7 @@ def load_world_model(run_dir: str | pathlib.Path):
         raise ValueError(f"run_dir: {run_dir} is not a world-model run (no 'world_model' config)")
     tok, tok_params = load_tokenizer(config["tokenizer_run"])
     wm = make_from_config(config, tok, config["data"]["action_dim"])
-    optim = OptimConfig(**config["fit"]["optim"])
-    tx = make_optimizer(optim)
-    k1, k2 = jax.random.split(jax.random.key(0))
-    abstract = jax.eval_shape(
-        lambda a, b: TrainState.create(wm.init(a), tx, b, ema=optim.ema_decay is not None), k1, k2
-    )
-    with CheckpointManager(run_dir / "checkpoints", create=False) as ckpt:
-        state = ckpt.restore(abstract)
-    params = state.ema_params if state.ema_params is not None else state.params
-    return wm, params, tok, tok_params
+    return wm, restore_params(run_dir, wm.init), tok, tok_params
 
 
 def train_world_model(
@@ -223,8 +184,8 @@ def train_world_model(
     state, history = fit(
         init_fn=wm.init,
         loss_fn=wm.loss,
-        batches=_Batches(loader, wm),
-        optim=_optim(run),
+        batches=_batches(loader, wm),
+        optim=optim_config(run),
         steps=run.steps if stop_at is None else min(stop_at, run.steps),
         out=out,
         config=config,

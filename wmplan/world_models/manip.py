@@ -257,19 +257,6 @@ class BlockCausalTransformer(nn.Module):
 # -- validation --------------------------------------------------------------------------------
 
 
-def _is_concrete(x: Any) -> bool:
-    return not isinstance(x, jax.core.Tracer)
-
-
-def _check_ids(name: str, x: jax.Array, high: int) -> None:
-    """Ids must lie in [0, high) (checked only on concrete arrays; traced ones pass)."""
-    if _is_concrete(x) and x.size:
-        host = np.asarray(x)  # concrete: check on the host, also when called inside a trace
-        lo, hi = int(host.min()), int(host.max())
-        if lo < 0 or hi >= high:
-            raise ValueError(f"{name} ids must lie in [0, {high}); got values in [{lo}, {hi}]")
-
-
 def _tokens(name: str, x: Any, num_tokens: int, high: int) -> jax.Array:
     """int [B, T, N] -> int32, validated (rank, N, dtype, id range)."""
     x = jnp.asarray(x)
@@ -277,7 +264,7 @@ def _tokens(name: str, x: Any, num_tokens: int, high: int) -> jax.Array:
         raise ValueError(
             f"{name} must be an integer array [B, T, N={num_tokens}]; got {x.dtype} {x.shape}"
         )
-    _check_ids(name, x, high)
+    maskgit.check_token_ids(name, x, high)
     return x.astype(jnp.int32)
 
 

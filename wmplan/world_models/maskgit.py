@@ -27,6 +27,7 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 SCHEDULES: tuple[str, ...] = ("cosine", "linear", "sqrt", "square")
@@ -34,6 +35,21 @@ SCHEDULES: tuple[str, ...] = ("cosine", "linear", "sqrt", "square")
 TokensToLogits = Callable[[jax.Array], jax.Array]  # int32 [B, N] -> f32 [B, N, V]
 # (key, tokens_to_logits output, temperature f32 [B]) -> (sampled int32 [B, N], logp f32 [B, N])
 SampleFn = Callable[[jax.Array, Any, jax.Array], tuple[jax.Array, jax.Array]]
+
+
+# -- input checks shared by the world models -------------------------------------------------
+def check_token_ids(name: str, x, high: int, what: str = "token ids") -> None:
+    """Raise ValueError naming `name` unless every id of `x` lies in [0, high).
+
+    Checked only on concrete arrays (on the host, so it also works for a concrete array closed
+    over inside a trace); traced values pass unchecked: no device->host sync inside jit.
+    """
+    if isinstance(x, jax.core.Tracer) or not getattr(x, "size", 0):
+        return
+    values = np.asarray(x)
+    lo, hi = int(values.min()), int(values.max())
+    if lo < 0 or hi >= high:
+        raise ValueError(f"{name} must hold {what} in [0, {high}); got values in [{lo}, {hi}]")
 
 
 # -- schedules ------------------------------------------------------------------------------

@@ -311,10 +311,6 @@ class NavCDiT(nn.Module):
 # -- validation ----------------------------------------------------------------------------------
 
 
-def _is_concrete(x: Any) -> bool:
-    return not isinstance(x, jax.core.Tracer)
-
-
 def _int_array(name: str, x: Any, expected: str, shape_ok) -> jax.Array:
     shape, dtype = getattr(x, "shape", None), getattr(x, "dtype", None)
     if shape is None or not shape_ok(tuple(shape)):
@@ -322,17 +318,6 @@ def _int_array(name: str, x: Any, expected: str, shape_ok) -> jax.Array:
     if not jnp.issubdtype(dtype, jnp.integer):
         raise ValueError(f"{name} must be {expected}; got dtype {dtype}")
     return x
-
-
-def _check_range(name: str, x: Any, hi: int, what: str) -> None:
-    """Token ids in [0, hi) when `x` is concrete (tracers are skipped: no host sync in jit)."""
-    if _is_concrete(x):
-        values = np.asarray(x)
-        if values.size and (values.min() < 0 or values.max() >= hi):
-            raise ValueError(
-                f"{name} must hold {what} in [0, {hi}); got values in "
-                f"[{values.min()}, {values.max()}]"
-            )
 
 
 # -- the world model ---------------------------------------------------------------------------
@@ -410,14 +395,14 @@ class NavWorldModel:
             f"int [B, tau={tau}, N={n}] (the last {tau} frames of {n} tokens)",
             lambda s: len(s) == 3 and s[1:] == (tau, n),
         )
-        _check_range(name, history, self.vocab_size, "token ids")
+        maskgit.check_token_ids(name, history, self.vocab_size, "token ids")
         return jnp.asarray(history).astype(jnp.int32)
 
     def _tokens(self, tokens: Any, batch: int, name: str, *, allow_mask: bool) -> jax.Array:
         n = self.num_tokens
         _int_array(name, tokens, f"int [B={batch}, N={n}]", lambda s: s == (batch, n))
         hi = self.vocab_size + 1 if allow_mask else self.vocab_size
-        _check_range(
+        maskgit.check_token_ids(
             name, tokens, hi, "token ids (mask id V allowed)" if allow_mask else "token ids"
         )
         return jnp.asarray(tokens).astype(jnp.int32)
