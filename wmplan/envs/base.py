@@ -15,8 +15,6 @@ wmplan tasks unchanged. What wmplan adds:
 from __future__ import annotations
 
 import abc
-import dataclasses
-from collections.abc import Mapping
 from typing import Any
 
 import jax
@@ -214,43 +212,6 @@ class ScriptedPolicy(abc.ABC):
     @abc.abstractmethod
     def act(self, key: jax.Array, state: State, pstate: Any) -> tuple[jax.Array, Any]:
         """The next action and policy state."""
-
-
-def apply_overrides(config: Any, overrides: Mapping[str, Any], task: str) -> Any:
-    """Returns `config` (a frozen dataclass) with `overrides` applied, checking names and types.
-
-    Raises:
-      ValueError: naming the unknown field, or the field whose value has the wrong type.
-    """
-    fields = {f.name: f for f in dataclasses.fields(config)}
-    for key, value in overrides.items():
-        if key not in fields:
-            raise ValueError(
-                f"unknown config field '{key}' for task '{task}'; expected one of {sorted(fields)}"
-            )
-        current = getattr(config, key)
-        if isinstance(current, bool):
-            ok = isinstance(value, bool)
-        elif isinstance(current, int):
-            ok = isinstance(value, int) and not isinstance(value, bool)
-        elif isinstance(current, float):
-            ok = isinstance(value, int | float) and not isinstance(value, bool)
-            value = float(value) if ok else value
-        elif isinstance(current, tuple):
-            ok = isinstance(value, tuple | list)
-            value = tuple(value) if ok else value
-        else:
-            ok = isinstance(value, type(current))
-        if not ok:
-            raise ValueError(
-                f"config field '{key}' of task '{task}' expects {type(current).__name__}, "
-                f"got {value!r}"
-            )
-        config = dataclasses.replace(config, **{key: value})
-    validate = getattr(config, "validate", None)
-    if validate is not None:
-        validate()
-    return config
 
 
 def wrap_for_episodes(env: brax_base.Env, episode_length: int, auto_reset: bool = True):

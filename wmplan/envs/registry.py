@@ -10,7 +10,8 @@ from __future__ import annotations
 import importlib
 from typing import Any
 
-from wmplan.envs.base import MjxEnv, apply_overrides
+from wmplan.config import apply_overrides
+from wmplan.envs.base import MjxEnv
 
 # name -> "module:Class"; modules are imported on first use so `import wmplan.envs.registry`
 # stays cheap.
@@ -46,5 +47,5 @@ def make(name: str, **overrides: Any) -> MjxEnv:
       ValueError: for an unknown task, an unknown config field or a value of the wrong type.
     """
     cls = _env_class(name)
-    config = apply_overrides(cls.default_config(), overrides, name)
+    config = apply_overrides(cls.default_config(), overrides)
     return cls(config)

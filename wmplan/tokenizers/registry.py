@@ -12,9 +12,10 @@ dataset with one override.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Callable, Mapping
+from collections.abc import Callable
 from typing import Any
 
+from wmplan.config import apply_overrides
 from wmplan.tokenizers import compact, target
 
 # name -> (tokenizer class, preset(name) -> config)
@@ -31,52 +32,6 @@ ALL_TOKENIZERS: tuple[str, ...] = tuple(TOKENIZERS)
 PRESETS: tuple[str, ...] = ("tiny", "small", "paper")
 
 Tokenizer = compact.CompactTokenizer | target.TargetTokenizer
-
-
-def _check_type(owner: str, key: str, current: Any, value: Any) -> Any:
-    if current is None or value is None:
-        return value
-    if isinstance(current, bool):
-        ok = isinstance(value, bool)
-    elif isinstance(current, int):
-        ok = isinstance(value, int) and not isinstance(value, bool)
-    elif isinstance(current, float):
-        ok = isinstance(value, int | float) and not isinstance(value, bool)
-        value = float(value) if ok else value
-    elif isinstance(current, tuple):
-        ok = isinstance(value, tuple | list)
-        value = tuple(value) if ok else value
-    else:
-        ok = isinstance(value, type(current))
-    if not ok:
-        raise ValueError(f"{owner}.{key} expects {type(current).__name__}; got {value!r}")
-    return value
-
-
-def apply_overrides(config: Any, overrides: Mapping[str, Any]) -> Any:
-    """`config` (a frozen dataclass) with `overrides` applied, checking names and types.
-
-    A dataclass-valued field takes a dataclass of the same type or a dict of overrides of it.
-
-    Raises:
-      ValueError: naming an unknown field or one whose value has the wrong type (or any error
-        of the config's own validation).
-    """
-    owner = type(config).__name__
-    fields = {f.name for f in dataclasses.fields(config)}
-    changes = {}
-    for key, value in overrides.items():
-        if key not in fields:
-            raise ValueError(
-                f"unknown config field {key!r} of {owner}; expected one of {sorted(fields)}"
-            )
-        current = getattr(config, key)
-        if dataclasses.is_dataclass(current) and isinstance(value, Mapping):
-            value = apply_overrides(current, value)
-        else:
-            value = _check_type(owner, key, current, value)
-        changes[key] = value
-    return dataclasses.replace(config, **changes)
 
 
 def make_config(kind: str, preset: str = "small", **overrides: Any) -> Any:

@@ -16,7 +16,7 @@ import dataclasses
 from collections.abc import Callable
 from typing import Any
 
-from wmplan.tokenizers.registry import apply_overrides
+from wmplan.config import apply_overrides
 from wmplan.world_models import manip, nav
 
 WORLD_MODELS: dict[str, tuple[type, Callable[[str], Any]]] = dict(
