@@ -118,18 +118,24 @@ def plan_latency(agent: Agent, obs: np.ndarray, goal: np.ndarray, repeats: int =
     return {"median_s": float(np.median(times)), "compile_s": compile_s, "repeats": repeats}
 
 
-def _candidate_frames(agent: Agent, result: dict, index: int, key: jax.Array) -> np.ndarray:
-    """Predicted final frames (decoded) of the best and the worst candidate of pair `index`."""
-    tok_params, wm_params = agent.params
-    costs = result["candidate_costs"][index]
+def _candidate_frames(agent: Agent, result: dict, pairs: int, key: jax.Array) -> np.ndarray:
+    """Decoded final predicted frames of the best and the worst candidate of the first
+    `pairs` plans: u8 [pairs, 2, S, S, 3] (one jitted call)."""
+    costs = result["candidate_costs"][:pairs]  # [B, P]
     finite = np.where(np.isfinite(costs), costs, -np.inf)
-    picks = [int(np.argmin(costs)), int(np.argmax(finite))]
-    cands = jnp.asarray(result["candidates"][index][picks])  # [2, *S]
-    actions = agent.parametrization.to_actions(cands)  # [2, H, A]
-    history = jnp.broadcast_to(result["history"][index], (2, *result["history"].shape[1:]))
-    tokens = agent.world_model.rollout(wm_params, history, actions, key)[:, -1]  # [2, N]
-    kwargs = {} if agent.config.decode_steps is None else {"steps": agent.config.decode_steps}
-    return np.asarray(agent.tokenizer.decode(tok_params, tokens, key, **kwargs))
+    picks = np.stack([np.argmin(costs, -1), np.argmax(finite, -1)], -1)  # [B, 2]
+    cands = np.take_along_axis(result["candidates"][:pairs], picks[..., None], 1)  # [B, 2, S]
+    history = np.repeat(result["history"][:pairs], 2, axis=0)  # [2 B, τ, N]
+
+    def frames(params, cands, history, key):
+        tok_params, wm_params = params
+        actions = agent.parametrization.to_actions(cands.reshape(-1, *cands.shape[2:]))
+        tokens = agent.world_model.rollout(wm_params, history, actions, key)[:, -1]
+        kwargs = {} if agent.config.decode_steps is None else {"steps": agent.config.decode_steps}
+        images = agent.tokenizer.decode(tok_params, tokens, key, **kwargs)  # [2 B, S, S, 3]
+        return images.reshape(*cands.shape[:2], *images.shape[1:])
+
+    return np.asarray(jax.jit(frames)(agent.params, cands, history, key))
 
 
 def _plot_trajectories(result: dict, path: pathlib.Path, count: int = 8) -> None:
@@ -238,10 +244,12 @@ def evaluate_planning(
         tmp.write_text(json.dumps(report, indent=1))
         os.replace(tmp, out_dir / "planning.json")
         _plot_trajectories(result, out_dir / "trajectories.png")
-        rows = []
-        for i in range(min(4, len(result["ate"]))):
-            best_worst = _candidate_frames(agent, result, i, jax.random.key(seed + 2 + i))
-            rows.append(np.stack([result["start_obs"][i], result["goal_obs"][i], *best_worst]))
+        shown = min(4, len(result["ate"]))
+        best_worst = _candidate_frames(agent, result, shown, jax.random.key(seed + 2))
+        rows = [
+            np.stack([result["start_obs"][i], result["goal_obs"][i], *best_worst[i]])
+            for i in range(shown)
+        ]
         labels = ["start", "goal", "best cand.", "worst cand."]
         save_image_grid(np.stack(rows), out_dir / "candidates.png", scale=2, labels=labels)
     return report

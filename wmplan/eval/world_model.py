@@ -93,8 +93,9 @@ def evaluate_run(
 
     flat_pred = pred.reshape(b * horizon, n)
     flat_true = future.reshape(b * horizon, n)
-    dec_pred = _decode(tok, tok_params, flat_pred, k_dec, decode_steps)
-    dec_true = _decode(tok, tok_params, flat_true, k_dec, decode_steps)
+    # one decode call (one compile) for predicted and true tokens: [2 B H, N]
+    decoded = _decode(tok, tok_params, jnp.concatenate([flat_pred, flat_true]), k_dec, decode_steps)
+    dec_pred, dec_true = decoded[: b * horizon], decoded[b * horizon :]
     gt = images[:, tau:].reshape(b * horizon, *images.shape[2:])
     psnr_pred = np.asarray(psnr(dec_pred, gt)).reshape(b, horizon).mean(0)
     psnr_recon = np.asarray(psnr(dec_true, gt)).reshape(b, horizon).mean(0)
