@@ -72,6 +72,11 @@ def _start_states(agent: Agent, frames: jax.Array, goal_frames: jax.Array):
     return state, tokens
 
 
+# Pairs planned at once: bounds the world model's batch (pairs x P x M rollouts x N tokens);
+# 256-token frames at the paper's P x M = 240 would otherwise need ~8 GiB a pair.
+_TOKEN_ROWS_PER_CALL = 1 << 17
+
+
 def plan_trajectories(
     agent: Agent, data: Dataset, *, pairs: int = 64, seed: int = 0
 ) -> dict[str, np.ndarray]:
@@ -83,8 +88,16 @@ def plan_trajectories(
     start_obs, goal_obs = images[:, tau - 1], images[:, tau - 1 + h]
     states, history = _start_states(agent, images[:, :tau], goal_obs)
     keys = jax.random.split(jax.random.key(seed), images.shape[0])
-    act = jax.jit(jax.vmap(agent.act_with, in_axes=(None, 0, 0, None, 0)))
-    _, _, info = act(agent.params, states, start_obs, None, keys)
+    cp = agent.cem_params
+    rows = cp.population * cp.rollouts * agent.num_tokens  # token rows one pair rolls out
+    chunk = max(1, _TOKEN_ROWS_PER_CALL // rows)
+
+    @jax.jit
+    def act(params, states, obs, keys):  # pairs in chunks of `chunk` (lax.map of a vmap)
+        one = lambda x: agent.act_with(params, x[0], x[1], None, x[2])
+        return jax.lax.map(one, (states, obs, keys), batch_size=chunk)
+
+    _, _, info = act(agent.params, states, start_obs, keys)
     planned = integrate_actions(info["plan"])  # f32 [B, H, 3] in the start frame
     zero = jnp.zeros_like(planned[:, :1])
     pred = np.asarray(jnp.concatenate([zero, planned], axis=1))  # [B, H + 1, 3]
