@@ -260,6 +260,34 @@ def test_pixel_cost_decodes_final_frame():
     np.testing.assert_array_equal(new.mean, np.zeros(3))  # no warm start
 
 
+def test_pixel_cost_decodes_the_goal_once_at_init():
+    """The decoded goal lives in the state: `act` does not decode it again (a counting
+    tokenizer), keeps it across steps, and re-decodes only for a new `goal_obs`."""
+    config = dataclasses.replace(_CONFIG, population=8, elites=2, cost="pixel")
+    agent = dot_agent(config)
+    latent_state = _dot_state(dot_agent(_CONFIG), (0.0, 0.0), (0.1, 0.0))
+    assert latent_state.goal_image is None  # the latent cost needs no decoded goal
+    state = _dot_state(agent, (0.0, 0.0), (0.1, 0.0))
+    np.testing.assert_array_equal(state.goal_image, dot_image(jnp.asarray([0.1, 0.0])))
+
+    calls = []
+
+    class Counting(DotTokenizer):
+        def decode(self, params, tokens, key):
+            calls.append(tokens.shape[0])  # trace-time: one entry per decode in the program
+            return super().decode(params, tokens, key)
+
+    counting = Agent(Counting(), None, DotWorldModel(), DOT_PARAMS, config)
+    _, new, _ = counting.act(state, dot_image(jnp.zeros(2)), None, jax.random.key(0))
+    assert calls == [config.population * config.rollouts]  # the candidates' frames only
+    np.testing.assert_array_equal(new.goal_image, state.goal_image)
+    calls.clear()
+    goal = dot_image(jnp.asarray([0.0, 0.2]))
+    _, moved, _ = counting.act(state, dot_image(jnp.zeros(2)), goal, jax.random.key(0))
+    assert sorted(calls) == [1, config.population * config.rollouts]
+    np.testing.assert_array_equal(moved.goal_image, goal)
+
+
 def test_from_run_uses_load_world_model(monkeypatch):
     import wmplan.train.world_model as wm_train
 

@@ -147,6 +147,8 @@ class AgentState:
     goal: jax.Array  # i32 [N]  goal tokens (encoded once, by `init`)
     mean: jax.Array  # f32 [*S]  initial CEM mean of the next plan (warm start)
     step: jax.Array  # i32 []  number of `act` calls so far
+    # f32 [S, S, 3] the decoded goal tokens (pixel cost only; decoded once, by `init`)
+    goal_image: jax.Array | None = None
 
 
 def _check_image(name: str, image: Any, size: int) -> jax.Array:
@@ -300,12 +302,23 @@ class Agent:
         goal_obs = _check_image("goal_obs", goal_obs, self.image_size)
         tok_params, _ = params
         tokens = self._encode(tok_params, obs)
+        goal = self._encode(tok_params, goal_obs)
         return AgentState(
             history=jnp.broadcast_to(tokens, (self.context, self.num_tokens)),
-            goal=self._encode(tok_params, goal_obs),
+            goal=goal,
             mean=self.cem_params.init_mean,
             step=jnp.zeros((), jnp.int32),
+            goal_image=self.goal_image(tok_params, goal),
         )
+
+    def goal_image(self, tok_params: Any, goal: jax.Array) -> jax.Array | None:
+        """The decoded goal f32 [S, S, 3] the pixel cost compares with (Alg. 1 l. 16), or
+        None for the latent cost or a `cost_fn` hook. A fixed key: the decoded goal is the
+        same in every `act` of an episode (a compact decoder samples)."""
+        if self.cost_fn is not None or self.config.cost != "pixel":
+            return None
+        key = jax.random.key(0)
+        return self._decode(tok_params, goal[None], key)[0]
 
     def _check_state(self, state: Any) -> None:
         if not isinstance(state, AgentState):
@@ -386,13 +399,13 @@ class Agent:
         self._check_state(agent_state)
         obs = _check_image("obs", obs, self.image_size)
         tok_params, _ = params
-        k_goal, k_plan = jax.random.split(key)
-        goal = agent_state.goal
+        _, k_plan = jax.random.split(key)
+        goal, goal_image = agent_state.goal, agent_state.goal_image
         if goal_obs is not None:
             goal = self._encode(tok_params, _check_image("goal_obs", goal_obs, self.image_size))
-        goal_image = None
-        if self.cost_fn is None and self.config.cost == "pixel":
-            goal_image = self._decode(tok_params, goal[None], k_goal)[0]  # Alg. 1 l. 16
+            goal_image = self.goal_image(tok_params, goal)
+        elif goal_image is None:
+            goal_image = self.goal_image(tok_params, goal)  # a state built without `init`
         history = jnp.concatenate(
             [agent_state.history[1:], self._encode(tok_params, obs)[None]], axis=0
         )
@@ -430,7 +443,10 @@ class Agent:
         else:
             mean = cp.init_mean
         mean = jnp.where(jnp.all(jnp.isfinite(mean)), mean, cp.init_mean)
-        new_state = AgentState(history=history, goal=goal, mean=mean, step=agent_state.step + 1)
+        new_state = AgentState(
+            history=history, goal=goal, mean=mean, step=agent_state.step + 1,
+            goal_image=goal_image if agent_state.goal_image is not None else None,
+        )  # fmt: skip
         m = cp.rollouts
         info = {
             "plan": plan,
