@@ -9,7 +9,9 @@ What an env must provide (every wmplan MJX task with a goal does; `nav` is the r
   (jittable, vmappable). Pass the bare env: an auto-reset wrapper would restart an episode
   in the middle of the scan.
 * ``state.obs["image"]`` u8 [S, S, 3] at the tokenizer's image size, and
-  ``state.obs["pose"]`` f32 [3] (x, y, yaw), or [2] (x, y) for envs without a heading.
+  ``state.obs["pose"]`` f32 [3] (x, y, yaw), or [2] (x, y) for envs without a heading; or
+  ``pose_fn(state)`` for envs whose success is about something other than ``obs["pose"]``
+  (`push`: the block, not the pusher; `manipulator`: the ball, not the hand).
 * The goal: by default ``state.info["goal"]`` (a pose like ``obs["pose"]``) and
   ``env.goal_obs(state)["image"]``, the image seen at the goal (`NavEnv.goal_obs`). Any
   other env passes ``goal_fn(state) -> (goal_image u8 [S, S, 3], goal_pose f32 [3])``.
@@ -18,7 +20,14 @@ What an env must provide (every wmplan MJX task with a goal does; `nav` is the r
 
 Success is reaching the goal position within ``tolerance`` metres (paper-style, 0.3 m by
 default; `NavConfig.goal_tolerance` is the same number), optionally also the heading within
-``yaw_tolerance`` radians, at any step up to T (the first time counts).
+``yaw_tolerance`` radians, at any step up to T (the first time counts). ``error_fn(pose,
+goal) -> (dist, yaw_error)`` replaces `goal_errors` (e.g. `push`'s block, whose yaw is
+symmetric modulo pi: ``goal_errors(..., yaw_period=jnp.pi)``).
+
+The agent is duck typed: anything with ``params``, ``init_with(params, obs, goal_obs) ->
+state`` and ``act_with(params, state, obs, goal_obs, key) -> (action, state, info)`` (info
+with ``cost`` and ``all_nonfinite``) runs, e.g. `Agent` or
+`wmplan.planning.hierarchical.HierarchicalAgent`.
 """
 
 from __future__ import annotations
@@ -33,10 +42,29 @@ import jax.numpy as jnp
 from wmplan.planning.agent import Agent
 
 GoalFn = Callable[[Any], tuple[jax.Array, jax.Array]]
+PoseFn = Callable[[Any], jax.Array]
+ErrorFn = Callable[[jax.Array, jax.Array], tuple[jax.Array, jax.Array]]
 
 
-def _wrap(a: jax.Array) -> jax.Array:
-    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
+def _wrap(a: jax.Array, period: float = 2 * jnp.pi) -> jax.Array:
+    return (a + period / 2) % period - period / 2
+
+
+def default_pose_fn(state: Any) -> jax.Array:
+    """``state.obs["pose"]``."""
+    return state.obs["pose"]
+
+
+def is_agent(agent: Any) -> bool:
+    """Whether `agent` has what the closed loop calls: ``params``, ``init_with`` and
+    ``act_with`` (an `Agent`, a `HierarchicalAgent`, or any object shaped like them)."""
+    if isinstance(agent, Agent):
+        return True
+    return (
+        hasattr(agent, "params")
+        and callable(getattr(agent, "init_with", None))
+        and callable(getattr(agent, "act_with", None))
+    )
 
 
 def default_goal_fn(env: Any) -> GoalFn:
@@ -53,12 +81,17 @@ def default_goal_fn(env: Any) -> GoalFn:
     return lambda state: (env.goal_obs(state)["image"], state.info["goal"])
 
 
-def goal_errors(pose: jax.Array, goal: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """(position error f32 [...], |wrapped yaw error| f32 [...]; 0 for 2-D poses)."""
+def goal_errors(
+    pose: jax.Array, goal: jax.Array, *, yaw_period: float = 2 * jnp.pi
+) -> tuple[jax.Array, jax.Array]:
+    """(position error f32 [...], |wrapped yaw error| f32 [...]; 0 for 2-D poses).
+
+    ``yaw_period``: the heading's symmetry (2 pi; pi for a shape that looks the same turned
+    by pi, like `push`'s block), so the yaw error lies in [0, yaw_period / 2]."""
     dist = jnp.linalg.norm(pose[..., :2] - goal[..., :2], axis=-1)
     if pose.shape[-1] < 3 or goal.shape[-1] < 3:
         return dist, jnp.zeros_like(dist)
-    return dist, jnp.abs(_wrap(pose[..., 2] - goal[..., 2]))
+    return dist, jnp.abs(_wrap(pose[..., 2] - goal[..., 2], yaw_period))
 
 
 def make_closed_loop(
@@ -72,12 +105,17 @@ def make_closed_loop(
     yaw_tolerance: float | None = None,
     stop_on_success: bool = True,
     compiler_options: Mapping[str, Any] | None = None,
+    pose_fn: PoseFn | None = None,
+    error_fn: ErrorFn | None = None,
+    record_images: int = 0,
+    record_info: tuple[str, ...] = (),
 ) -> Callable[[jax.Array], dict[str, jax.Array]]:
     """Build (and jit once) the closed-loop program ``run(key) -> metrics``.
 
     Args:
       env: a pure JAX env with a goal (module docstring).
-      agent: an `Agent` whose tokenizer takes the env's images.
+      agent: an `Agent` whose tokenizer takes the env's images, or any object with the same
+        ``params`` / ``init_with`` / ``act_with`` (module docstring).
       episodes: E episodes, vmapped (static).
       max_steps: T control steps per episode, one `lax.scan` (static).
       goal_fn: ``state -> (goal_image, goal_pose)``; default `default_goal_fn(env)`.
@@ -86,19 +124,32 @@ def make_closed_loop(
       stop_on_success: execute zero actions once an episode has succeeded.
       compiler_options: XLA options for `jax.jit` (e.g. a lower backend optimisation level
         for CPU tests, where compiling costs more than running).
+      pose_fn: ``state -> pose f32 [P]`` compared with the goal pose; default
+        ``state.obs["pose"]``.
+      error_fn: ``(pose [..., P], goal [..., P]) -> (dist, yaw_error)``; default `goal_errors`.
+      record_images: also return the observations of the first that many episodes (static;
+        0: none) as ``images`` u8 [R, T + 1, S, S, 3] and their goal images ``goal_images``
+        u8 [R, S, S, 3].
+      record_info: keys of the agent's ``info`` to return per step, as ``info`` {key: [E, T,
+        ...]} (e.g. ``("planner_action",)`` of a `HierarchicalAgent`).
 
     Returns:
-      ``run(key)``; the agent's parameters are arguments of the jitted program (not baked-in
-      constants), so a new checkpoint of the same shapes reuses the compilation. metrics (E
+      ``run(key, params=None)``; the agent's parameters are arguments of the jitted program
+      (not baked-in constants), so a new checkpoint of the same shapes reuses the compilation:
+      ``run(key)`` uses ``agent.params``, ``run(key, params)`` any tree of the same shapes
+      (e.g. `HierarchicalAgent.params_for` another executor). metrics (E
       episodes, T steps): ``success`` bool [E], ``steps_to_success`` i32 [E] (actions executed
       before the goal was first reached; -1 if never), ``final_dist`` / ``final_yaw_error``
       f32 [E] (after T steps), ``min_dist`` f32 [E], ``poses`` f32 [E, T + 1, P] (start pose
       first), ``goal`` f32 [E, P], ``actions`` f32 [E, T, A], ``predicted_cost`` f32 [E, T]
       (the executed candidate's planning cost), ``all_nonfinite`` bool [E, T],
-      ``env_metrics`` (each of ``state.metrics`` as [E, T]) and ``success_rate`` f32 [].
+      ``env_metrics`` (each of ``state.metrics`` as [E, T]) and ``success_rate`` f32 [];
+      plus ``images`` / ``goal_images`` with ``record_images`` and ``info`` with
+      ``record_info``.
 
     Raises:
-      ValueError naming the argument: non-positive sizes or tolerance, no goal source.
+      ValueError naming the argument: non-positive sizes or tolerance, no goal source, an
+      agent without ``params`` / ``init_with`` / ``act_with``.
     """
     for name, value in (("episodes", episodes), ("max_steps", max_steps)):
         if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
@@ -107,12 +158,23 @@ def make_closed_loop(
         raise ValueError(f"tolerance must be > 0 metres; got {tolerance!r}")
     if yaw_tolerance is not None and not float(yaw_tolerance) > 0:
         raise ValueError(f"yaw_tolerance must be None or > 0 radians; got {yaw_tolerance!r}")
-    if not isinstance(agent, Agent):
-        raise ValueError(f"agent must be a wmplan.planning.Agent; got {type(agent).__name__}")
+    n_img = record_images
+    if isinstance(n_img, bool) or not isinstance(n_img, numbers.Integral) or n_img < 0:
+        raise ValueError(f"record_images must be a static int >= 0; got {n_img!r}")
+    n_img = min(int(n_img), episodes)
+    record_info = tuple(record_info)
+    if not is_agent(agent):
+        raise ValueError(
+            f"agent must be a wmplan.planning.Agent (or have params, init_with and act_with, "
+            f"like HierarchicalAgent); got {type(agent).__name__}"
+        )
     goal_fn = default_goal_fn(env) if goal_fn is None else goal_fn
+    pose_fn = default_pose_fn if pose_fn is None else pose_fn
+    error_fn = goal_errors if error_fn is None else error_fn
+    poses_of = jax.vmap(pose_fn)
 
     def reached(pose, goal):
-        dist, yaw_err = goal_errors(pose, goal)
+        dist, yaw_err = error_fn(pose, goal)
         ok = dist < tolerance
         if yaw_tolerance is not None:
             ok = ok & (yaw_err < yaw_tolerance)
@@ -126,35 +188,52 @@ def make_closed_loop(
         env_state = jax.vmap(env.reset)(jax.random.split(k_reset, episodes))
         goal_image, goal_pose = jax.vmap(goal_fn)(env_state)
         agent_state = init(params, env_state.obs["image"], goal_image)
-        ok0, dist0, _ = reached(env_state.obs["pose"], goal_pose)
+        pose0 = poses_of(env_state)
+        ok0, dist0, _ = reached(pose0, goal_pose)
         first = jnp.where(ok0, 0, -1).astype(jnp.int32)  # i32 [E]
 
         def body(carry, t):
             env_state, agent_state, done, first, min_dist = carry
             keys = jax.random.split(jax.random.fold_in(k_act, t), episodes)
             action, agent_state, info = act(params, agent_state, env_state.obs["image"], None, keys)
+            missing = [k for k in record_info if k not in info]
+            if missing:
+                raise ValueError(f"record_info: the agent's info has no {missing}; it has "
+                                 f"{sorted(info)}")  # fmt: skip
             if stop_on_success:
                 action = jnp.where(done[:, None], 0.0, action)
             env_state = jax.vmap(env.step)(env_state, action)
-            ok, dist, _ = reached(env_state.obs["pose"], goal_pose)
+            pose = poses_of(env_state)
+            ok, dist, _ = reached(pose, goal_pose)
             first = jnp.where(~done & ok, t + 1, first)
             out = {
-                "pose": env_state.obs["pose"],
+                "pose": pose,
                 "action": action,
                 "cost": info["cost"],
                 "all_nonfinite": info["all_nonfinite"],
                 "env_metrics": env_state.metrics,
+                "info": {k: info[k] for k in record_info},
             }
+            if n_img:
+                out["image"] = env_state.obs["image"][:n_img]
             carry = (env_state, agent_state, done | ok, first, jnp.minimum(min_dist, dist))
             return carry, out
 
         carry = (env_state, agent_state, ok0, first, dist0)
         carry, out = jax.lax.scan(body, carry, jnp.arange(max_steps, dtype=jnp.int32))
         final_state, _, done, first, min_dist = carry
-        _, final_dist, final_yaw = reached(final_state.obs["pose"], goal_pose)
+        _, final_dist, final_yaw = reached(poses_of(final_state), goal_pose)
         per_step = lambda x: jnp.swapaxes(x, 0, 1)  # [T, E, ...] -> [E, T, ...]
-        poses = jnp.concatenate([env_state.obs["pose"][:, None], per_step(out["pose"])], 1)
+        poses = jnp.concatenate([pose0[:, None], per_step(out["pose"])], 1)
+        extra = {}
+        if n_img:
+            first_images = env_state.obs["image"][:n_img, None]
+            extra["images"] = jnp.concatenate([first_images, per_step(out["image"])], 1)
+            extra["goal_images"] = goal_image[:n_img]
+        if record_info:
+            extra["info"] = jax.tree.map(per_step, out["info"])
         return {
+            **extra,
             "success": done,
             "steps_to_success": first,
             "final_dist": final_dist,
@@ -172,7 +251,11 @@ def make_closed_loop(
     jitted = jax.jit(
         run, compiler_options=None if compiler_options is None else dict(compiler_options)
     )
-    return lambda key: jitted(agent.params, key)
+
+    def run_with(key: jax.Array, params: Any = None) -> dict[str, jax.Array]:
+        return jitted(agent.params if params is None else params, key)
+
+    return run_with
 
 
 def closed_loop(
@@ -187,6 +270,10 @@ def closed_loop(
     yaw_tolerance: float | None = None,
     stop_on_success: bool = True,
     compiler_options: Mapping[str, Any] | None = None,
+    pose_fn: PoseFn | None = None,
+    error_fn: ErrorFn | None = None,
+    record_images: int = 0,
+    record_info: tuple[str, ...] = (),
 ) -> dict[str, jax.Array]:
     """Run E closed-loop episodes of T steps (compiles once per call; reuse
     `make_closed_loop` to run many keys). Arguments and metrics: `make_closed_loop`."""
@@ -200,5 +287,9 @@ def closed_loop(
         yaw_tolerance=yaw_tolerance,
         stop_on_success=stop_on_success,
         compiler_options=compiler_options,
+        pose_fn=pose_fn,
+        error_fn=error_fn,
+        record_images=record_images,
+        record_info=record_info,
     )
     return run(key)
