@@ -180,30 +180,43 @@ def _cmd_eval_world_model(args) -> int:
 
 
 def _cmd_quickstart(args) -> int:
-    from wmplan.data.collect import collect
-    from wmplan.data.loader import WindowLoader
-    from wmplan.data.preview import save_dataset_preview
+    import dataclasses
 
+    import jax
+
+    from wmplan.data.format import Dataset
+    from wmplan.data.preview import save_dataset_preview
+    from wmplan.experiments import compact_nav
+
+    preset = args.preset
+    if preset == "auto":
+        preset = "quickstart" if jax.default_backend() == "cpu" else "small"
+    cfg = compact_nav.PRESETS[preset]
+    if args.seed is not None:
+        cfg = dataclasses.replace(cfg, seed=args.seed)
+    print(f"wmplan quickstart: the CompACT navigation experiment, preset {preset!r} on "
+          f"{jax.devices()[0].device_kind} -> {args.out}")  # fmt: skip
+    result = compact_nav.run(cfg, args.out, progress=not args.no_progress)
     out = pathlib.Path(args.out)
-    print(f"[1/3] collecting {args.episodes} nav episodes x {args.steps} steps (MJX, batched)")
-    ds = collect(
-        "nav",
-        episodes=args.episodes,
-        steps=args.steps,
-        out=str(out / "data" / "nav"),
-        seed=args.seed,
-        episodes_per_shard=args.episodes,
-        env_overrides={"topdown": True},
-    )
-    print(f"      {ds}")
-    print("[2/3] reading training windows back (context 4, horizon 1)")
-    loader = WindowLoader(ds, context=4, horizon=1, batch_size=8, seed=args.seed)
-    batch = next(iter(loader.epoch(0)))
-    print("      batch:", {k: (v.dtype.name, v.shape) for k, v in batch.items()})
-    print("[3/3] writing a picture of the episodes")
-    path = save_dataset_preview(ds, out / "nav_episodes.png", num_episodes=4, num_frames=8)
-    print(f"done: {path}")
+    preview = save_dataset_preview(
+        Dataset(str(out / "data" / "nav_heldout")), out / "nav_heldout.png", num_episodes=4,
+        num_frames=8,
+    )  # fmt: skip
+    print()
+    print(result["table"])
+    print()
+    print("pictures:")
+    for path in [preview, *sorted(out.glob("eval/*.png")), *sorted(out.glob("wm_eval/*.png")),
+                 *sorted(out.glob("plan_*/*.png"))]:  # fmt: skip
+        print(f"  {path}")
+    print(f"table: {out / 'table.md'}")
     return 0
+
+
+def _cmd_bench(args) -> int:
+    from wmplan.bench import cli as bench_cli
+
+    return bench_cli.run(args)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -326,12 +339,30 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--steps", type=int, default=None, help="compact decoding steps")
     e.set_defaults(fn=_cmd_eval_world_model)
 
-    s = sub.add_parser("quickstart", help="the embedded default job (CPU-friendly sizes)")
+    s = sub.add_parser(
+        "quickstart",
+        help="the embedded default: the CompACT nav experiment end to end, small sizes",
+        description="Collect nav data in MJX, train the target and CompACT tokenizers and a "
+        "world model on each, plan with CEM on held-out layouts and print the table "
+        "(CompACT Tab. 4). Preset 'auto': 'quickstart' (tiny models, CPU minutes) without a "
+        "GPU, 'small' with one. Interrupted runs resume from what is on disk.",
+    )
     s.add_argument("--out", default="runs/quickstart")
-    s.add_argument("--episodes", type=int, default=16)
-    s.add_argument("--steps", type=int, default=24)
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--preset", default="auto", choices=["auto", "quickstart", "small", "paper"])
+    s.add_argument("--seed", type=int, default=None)
+    s.add_argument("--no-progress", action="store_true")
     s.set_defaults(fn=_cmd_quickstart)
+
+    from wmplan.bench import cli as bench_cli  # argparse only: imports no JAX
+
+    s = sub.add_parser(
+        "bench",
+        help="latency suite: plan breakdown, sweeps, training throughput, matmul ceiling",
+        description="Planning cost against the compute floor (JSON + PNGs in --out); "
+        "see wmplan/bench/ and benchmarks/RESULTS.md.",
+    )
+    bench_cli.add_parsers(s)
+    s.set_defaults(fn=_cmd_bench)
     return p
 
 

@@ -51,13 +51,15 @@ def load_frames(path: str | pathlib.Path, *, key: str = "image", max_frames: int
     return frames[:max_frames] if max_frames is not None else frames
 
 
-def _encode_all(fn, params, frames: np.ndarray, batch: int = 256, desc: str = "encode"):
+def _encode_all(
+    fn, params, frames: np.ndarray, batch: int = 256, desc: str = "encode", progress: bool = True
+):
     """Applies a jitted `fn(params, images [b, ...]) -> [b, ...]` over frames in batches."""
     out = []
     n = len(frames)
     pad = (-n) % batch
     padded = np.concatenate([frames, np.repeat(frames[-1:], pad, 0)]) if pad else frames
-    for i in tqdm(range(0, len(padded), batch), desc=desc, leave=False):
+    for i in tqdm(range(0, len(padded), batch), desc=desc, leave=False, disable=not progress):
         out.append(np.asarray(fn(params, padded[i : i + batch])))
     return np.concatenate(out)[:n]
 
@@ -177,8 +179,9 @@ def train_tokenizer(
                 f"target config than the compact preset's"
             )
         targets = _encode_all(
-            jax.jit(target_tok.encode), target_params, frames, desc="target tokens"
-        )
+            jax.jit(target_tok.encode), target_params, frames, desc="target tokens",
+            progress=progress,
+        )  # fmt: skip
 
         def init_fn(key):
             return tok.init(key, sample, target_params=target_params)["compact"]

@@ -152,7 +152,9 @@ def train_world_model(
     source = Dataset(data)
     action_dim = len(source.metadata["action_low"])
     wm = wm_registry.for_tokenizer(run.kind, run.preset, tok, action_dim, **dict(run.overrides))
-    tokens = encode_dataset(source, tokenizer_run, tokens_dir, tokenizer=(tok, tok_params))
+    tokens = encode_dataset(
+        source, tokenizer_run, tokens_dir, tokenizer=(tok, tok_params), progress=progress
+    )
     loader = WindowLoader(
         tokens,
         context=wm.context,

@@ -1,0 +1,93 @@
+"""The CompACT nav experiment end to end at the smallest sizes, its resume and its settings."""
+
+import argparse
+import dataclasses
+import json
+import math
+
+import pytest
+
+from wmplan.experiments import compact_nav
+
+# One compact tokenizer and one world model keep the run to ~2 minutes on 2 CPU cores.
+_TINY = dataclasses.replace(
+    compact_nav.PRESETS["quickstart"],
+    episodes=8, steps_per_episode=13, heldout_episodes=4, target_steps=4, tok_steps=4,
+    wm_steps=4, tokens=(8,), wm_on=("compact8",), batch_size=4, pairs=3, population=4,
+    rollouts=1, closed_loop_episodes=2, closed_loop_steps=2, tokenizer_eval_frames=8,
+    latency_repeats=1,
+)  # fmt: skip
+
+
+def test_pipeline_runs_end_to_end_and_resumes(tmp_path):
+    lines = []
+    result = compact_nav.run(_TINY, tmp_path, progress=False, log=lines.append)
+    assert list(result["tokenizers"]) == ["target", "compact8"]
+    assert list(result["world_models"]) == ["compact8"]
+    (row,) = result["rows"]
+    assert row["tokenizer"] == "compact8" and row["num_tokens"] == 8
+    assert math.isfinite(row["ate"]) and row["ate"] >= 0 and math.isfinite(row["rpe"])
+    assert row["closed_loop"]["episodes"] == 2
+    table = (tmp_path / "table.md").read_text()
+    assert "| compact8 | 8 |" in table and "plan latency (ms)" in table
+    summary = json.loads((tmp_path / "planning_summary.json").read_text())
+    assert summary[0]["tokenizer"] == "compact8"
+    for name in ("eval/tokenizer_eval.json", "wm_eval/world_model_eval.json",
+                 "plan_compact8/planning.json", "plan_compact8/trajectories.png"):  # fmt: skip
+        assert (tmp_path / name).is_file(), name
+    # the world model was trained with the factorised head of the preset
+    wm_config = json.loads((tmp_path / "wm_compact8" / "config.json").read_text())
+    assert ["head", "factorized"] in wm_config["world_model"]["overrides"]
+
+    # a rerun finds every stage done: no training step runs again, the same table comes back
+    def steps_logged(run_dir):
+        return (tmp_path / run_dir / "metrics.jsonl").read_text().count("\n")
+
+    before = {d: steps_logged(d) for d in ("target", "compact8", "wm_compact8")}
+    again = compact_nav.run(_TINY, tmp_path, progress=False, log=lines.append)
+    assert {d: steps_logged(d) for d in before} == before
+    assert again["rows"][0]["ate"] == pytest.approx(row["ate"])
+
+
+def test_deadline_skips_later_stages(tmp_path):
+    cfg = dataclasses.replace(_TINY, deadline=0.0)
+    lines = []
+    result = compact_nav.run(cfg, tmp_path, progress=False, log=lines.append)
+    assert result["rows"] == [] and result["tokenizers"] == {}
+    assert any("deadline reached" in line for line in lines)
+    assert not (tmp_path / "table.md").exists()
+
+
+def test_decode_steps_cap_applies_only_to_many_token_models():
+    cfg = dataclasses.replace(_TINY, max_wm_decode_steps=16, wm_overrides=(("head", "full"),))
+    assert compact_nav.world_model_overrides(cfg, 16) == (("head", "full"),)  # 8 steps
+    assert compact_nav.world_model_overrides(cfg, 32) == (("head", "full"),)  # 16 steps
+    assert compact_nav.world_model_overrides(cfg, 256) == (("head", "full"), ("decode_steps", 16))
+    uncapped = dataclasses.replace(cfg, max_wm_decode_steps=None)
+    assert compact_nav.world_model_overrides(uncapped, 256) == (("head", "full"),)
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        ({"preset": "huge"}, "preset"),
+        ({"episodes": 0}, "episodes"),
+        ({"steps_per_episode": 8}, "steps_per_episode"),
+        ({"tokens": ()}, "tokens"),
+        ({"closed_loop_episodes": -1}, "closed_loop_episodes"),
+        ({"max_wm_decode_steps": 0}, "max_wm_decode_steps"),
+    ],
+)
+def test_bad_settings_name_the_field(change, message):
+    with pytest.raises(ValueError, match=message):
+        dataclasses.replace(_TINY, **change).validate()
+
+
+def test_flags_override_the_preset():
+    p = argparse.ArgumentParser()
+    compact_nav.add_arguments(p)
+    args = p.parse_args(["--preset", "quickstart", "--wm-steps", "7", "--tokens", "16",
+                         "--model-preset", "small"])  # fmt: skip
+    cfg = compact_nav.config_from_args(args)
+    assert cfg.wm_steps == 7 and cfg.tokens == (16,) and cfg.preset == "small"
+    assert cfg.pairs == compact_nav.PRESETS["quickstart"].pairs
