@@ -31,6 +31,7 @@ from tqdm.auto import tqdm
 
 from wmplan.data.format import Dataset
 from wmplan.tokenizers import registry as tok_registry
+from wmplan.train.checkpoint import CheckpointManager
 from wmplan.train.loop import fit
 from wmplan.train.runs import check_positive_ints, optim_config, restore_params
 
@@ -134,6 +135,16 @@ def load_tokenizer(run_dir: str | pathlib.Path):
     return tok, {"compact": compact, "target": target_params}
 
 
+def _reached(out: str | pathlib.Path, steps: int) -> bool:
+    """Whether the run in `out` has a checkpoint at `steps` or later."""
+    ckpt_dir = pathlib.Path(out) / "checkpoints"
+    if not ckpt_dir.is_dir():
+        return False
+    with CheckpointManager(ckpt_dir, create=False) as ckpt:
+        latest = ckpt.latest_step()
+    return latest is not None and latest >= steps
+
+
 def train_tokenizer(
     data: str, out: str, run: TokenizerRun, *, progress: bool = True, stop_at: int | None = None
 ):
@@ -178,10 +189,12 @@ def train_tokenizer(
                 f"target_run: {run.target_run} was trained with a different "
                 f"target config than the compact preset's"
             )
-        targets = _encode_all(
-            jax.jit(target_tok.encode), target_params, frames, desc="target tokens",
-            progress=progress,
-        )  # fmt: skip
+        steps = run.steps if stop_at is None else min(stop_at, run.steps)
+        if not _reached(out, steps):  # a finished run needs no target tokens to resume
+            targets = _encode_all(
+                jax.jit(target_tok.encode), target_params, frames, desc="target tokens",
+                progress=progress,
+            )  # fmt: skip
 
         def init_fn(key):
             return tok.init(key, sample, target_params=target_params)["compact"]
