@@ -14,7 +14,7 @@ _TINY = dataclasses.replace(
     compact_nav.PRESETS["quickstart"],
     episodes=8, steps_per_episode=13, heldout_episodes=4, target_steps=4, tok_steps=4,
     wm_steps=4, tokens=(8,), wm_on=("compact8",), batch_size=4, pairs=3, population=4,
-    rollouts=1, closed_loop_episodes=2, closed_loop_steps=2, tokenizer_eval_frames=8,
+    rollouts=1, closed_loop_episodes=0, closed_loop_steps=2, tokenizer_eval_frames=8,
     latency_repeats=1,
 )  # fmt: skip
 
@@ -27,7 +27,7 @@ def test_pipeline_runs_end_to_end_and_resumes(tmp_path):
     (row,) = result["rows"]
     assert row["tokenizer"] == "compact8" and row["num_tokens"] == 8
     assert math.isfinite(row["ate"]) and row["ate"] >= 0 and math.isfinite(row["rpe"])
-    assert row["closed_loop"]["episodes"] == 2
+    assert row["closed_loop"] is None  # (closed loop: tests/planning/test_mpc.py)
     table = (tmp_path / "table.md").read_text()
     assert "| compact8 | 8 |" in table and "plan latency (ms)" in table
     summary = json.loads((tmp_path / "planning_summary.json").read_text())
@@ -39,7 +39,8 @@ def test_pipeline_runs_end_to_end_and_resumes(tmp_path):
     wm_config = json.loads((tmp_path / "wm_compact8" / "config.json").read_text())
     assert ["head", "factorized"] in wm_config["world_model"]["overrides"]
 
-    # a rerun finds every stage done: no training step runs again, the same table comes back
+    # a rerun finds every stage done: no training step runs again, evaluations come from
+    # <out>/stages/, the same table comes back
     def steps_logged(run_dir):
         return (tmp_path / run_dir / "metrics.jsonl").read_text().count("\n")
 
@@ -47,6 +48,12 @@ def test_pipeline_runs_end_to_end_and_resumes(tmp_path):
     again = compact_nav.run(_TINY, tmp_path, progress=False, log=lines.append)
     assert {d: steps_logged(d) for d in before} == before
     assert again["rows"][0]["ate"] == pytest.approx(row["ate"])
+    assert (tmp_path / "stages" / "plan_compact8.json").is_file()
+    # a changed setting invalidates the cached evaluations (the planning pairs here)
+    fewer = dataclasses.replace(_TINY, pairs=2)
+    assert (
+        compact_nav.run(fewer, tmp_path, progress=False, log=lines.append)["rows"][0]["pairs"] == 2
+    )
 
 
 def test_deadline_skips_later_stages(tmp_path):

@@ -36,8 +36,9 @@ import argparse
 import json
 import pathlib
 import time
-from collections.abc import Callable
 from typing import Any
+
+from wmplan.experiments.stages import cached
 
 TASKS = ("push", "manipulator")
 _FAST = {"xla_backend_optimization_level": 0}
@@ -85,21 +86,6 @@ def _parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-progress", action="store_true")
     return p
-
-
-def _cached(path: pathlib.Path, settings: dict[str, Any], fn: Callable[[], Any]) -> Any:
-    """fn()'s JSON result, reused from `path` when it was made with the same settings."""
-    settings = json.loads(json.dumps(settings))
-    if path.is_file():
-        record = json.loads(path.read_text())
-        if record.get("settings") == settings:
-            return record["result"]
-    result = fn()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps({"settings": settings, "result": result}, indent=1))
-    tmp.replace(path)
-    return result
 
 
 def _world_model(run_dir: str) -> Any:
@@ -290,7 +276,7 @@ def main(argv: list[str] | None = None) -> int:
     wm_eval = None
     if wm_runs and time_left("evaluating world models on held-out windows"):
         settings = {"runs": wm_runs, "data": str(eval_data), **trained}
-        wm_eval = _cached(stages / "wm_eval.json", settings, eval_world_models)
+        wm_eval = cached(stages / "wm_eval.json", settings, eval_world_models)
 
     idm_runs: dict[str, str] = {}
     idm_table: dict[str, Any] = {}
@@ -310,7 +296,7 @@ def main(argv: list[str] | None = None) -> int:
             def eval_idm(d=run_dir):
                 return evaluate_idm(d, str(eval_data), steps=args.idm_sample_steps, seed=args.seed)
 
-            idm_table[name] = _cached(stages / f"idm_{name}.json", settings, eval_idm)
+            idm_table[name] = cached(stages / f"idm_{name}.json", settings, eval_idm)
             print(name, json.dumps(idm_table[name]), flush=True)
 
     env = env_registry.make(args.task, **env_overrides)
@@ -337,7 +323,7 @@ def main(argv: list[str] | None = None) -> int:
                 compiler_options=_FAST if args.fast_compile else None,
             )  # fmt: skip
 
-        closed[name] = _cached(stages / f"manip_{name}.json", settings, closed_loop)
+        closed[name] = cached(stages / f"manip_{name}.json", settings, closed_loop)
         for mode, m in closed[name]["modes"].items():
             keep = ("success_rate", "mean_steps_to_success", "final_dist", "start_dist")
             print(name, mode, json.dumps({k: m[k] for k in keep}), flush=True)
@@ -353,7 +339,7 @@ def main(argv: list[str] | None = None) -> int:
                 seed=args.seed,
             )  # fmt: skip
 
-        video = _cached(stages / "video.json", settings, video_prediction)
+        video = cached(stages / "video.json", settings, video_prediction)
 
     text = _table(args, tokens, idm_table, closed, video, wm_eval, jax.devices()[0].device_kind)
     out.mkdir(parents=True, exist_ok=True)

@@ -1,7 +1,8 @@
 """The CompACT navigation experiment (CompACT Tab. 4) on the MJX nav task, from an empty folder.
 
 Stages (each resumes: finished collection shards are kept, training continues from the
-latest checkpoint, so a rerun after an interruption or a deadline picks up where it stopped):
+latest checkpoint, evaluations are cached in ``<out>/stages/`` by the settings, so a rerun
+after an interruption or a deadline picks up where it stopped):
 
   1. collect nav episodes on training layouts, and held-out-layout episodes for evaluation;
   2. train the target tokenizer, then CompACT tokenizers at each of ``tokens``;
@@ -38,6 +39,8 @@ import pathlib
 import time
 from collections.abc import Callable
 from typing import Any
+
+from wmplan.experiments.stages import cached
 
 
 @dataclasses.dataclass(frozen=True)
@@ -139,11 +142,12 @@ PRESETS: dict[str, NavExperiment] = {
         batch_size=32,
         lr=1e-3,
         max_wm_decode_steps=8,
-        pairs=16,
+        pairs=8,
         population=32,
         rollouts=2,
-        closed_loop_episodes=16,
+        closed_loop_episodes=8,
         closed_loop_steps=12,
+        closed_loop_on=("compact16", "compact8"),  # the 64-token baseline: ~6x the CPU time
         tokenizer_eval_frames=64,
         latency_repeats=5,
     ),  # fmt: skip
@@ -251,10 +255,16 @@ def run(
             )  # fmt: skip
             train_tokenizer(str(train_data), str(run_dir), run_cfg, progress=progress)
             tokenizers[f"compact{n}"] = run_dir
+    # evaluations are cached by these settings (every field but the deadline): a rerun skips them
+    settings = {k: v for k, v in dataclasses.asdict(cfg).items() if k != "deadline"}
+    stages = out / "stages"
     if tokenizers and time_left("evaluating tokenizers on held-out layouts"):
-        report = evaluate_tokenizers(
-            [str(d) for d in tokenizers.values()], str(eval_data), str(out / "eval"),
-            num_frames=cfg.tokenizer_eval_frames,
+        report = cached(
+            stages / "tokenizer_eval.json", {**settings, "runs": sorted(tokenizers)},
+            lambda: evaluate_tokenizers(
+                [str(d) for d in tokenizers.values()], str(eval_data), str(out / "eval"),
+                num_frames=cfg.tokenizer_eval_frames,
+            ),
         )  # fmt: skip
         for m in report["results"]:
             log(f"   {m['kind']:8s} {m['num_tokens']:4d} tokens: PSNR {m['psnr']:.2f} dB, "
@@ -279,8 +289,11 @@ def run(
             )
             world_models[name] = str(run_dir)
     if world_models and time_left("evaluating world models on held-out layouts"):
-        report = evaluate_world_models(list(world_models.values()), str(eval_data),
-                                       str(out / "wm_eval"))  # fmt: skip
+        report = cached(
+            stages / "wm_eval.json", {**settings, "runs": sorted(world_models)},
+            lambda: evaluate_world_models(list(world_models.values()), str(eval_data),
+                                          str(out / "wm_eval")),
+        )  # fmt: skip
         for name, m in zip(world_models, report["results"], strict=True):
             psnr = m["rollout_psnr"]
             log(f"   {name:10s} next-frame token accuracy {m['one_step_token_accuracy']:.3f}, "
@@ -295,11 +308,14 @@ def run(
         if not time_left(f"planning with the {name} world model"):
             break
         closed = cfg.closed_loop_on is None or name in cfg.closed_loop_on
-        r = evaluate_planning(
-            run_dir, str(eval_data), str(out / f"plan_{name}"), config=agent_config,
-            pairs=cfg.pairs, closed_loop_episodes=cfg.closed_loop_episodes if closed else 0,
-            closed_loop_steps=cfg.closed_loop_steps, latency_repeats=cfg.latency_repeats,
-            seed=cfg.seed,
+        r = cached(
+            stages / f"plan_{name}.json", settings,
+            lambda run_dir=run_dir, name=name, closed=closed: evaluate_planning(
+                run_dir, str(eval_data), str(out / f"plan_{name}"), config=agent_config,
+                pairs=cfg.pairs, closed_loop_episodes=cfg.closed_loop_episodes if closed else 0,
+                closed_loop_steps=cfg.closed_loop_steps, latency_repeats=cfg.latency_repeats,
+                seed=cfg.seed,
+            ),
         )  # fmt: skip
         rows.append({"tokenizer": name, **{k: v for k, v in r.items() if "per_pair" not in k}})
         log(f"   {name}: ATE {r['ate']:.3f} m, RPE {r['rpe']:.3f} m, plan "
