@@ -1,4 +1,6 @@
-"""CPU smoke test of `benchmarks/planning.py`: tiny models, a few calls, sane numbers."""
+"""CPU smoke test of `python -m benchmarks.planning` (the shim over `wmplan.bench.planning`):
+tiny models, a few calls, the closed loop, sane numbers. The breakdown with both costs, the
+sweeps and the FLOP counter are tested in tests/bench/."""
 
 import json
 import math
@@ -6,6 +8,7 @@ import math
 import jax.numpy as jnp
 
 from benchmarks import planning as bench
+from wmplan.bench import models, timing
 from wmplan.tokenizers import registry as tok_registry
 
 _P, _M = 4, 2
@@ -21,38 +24,25 @@ def test_planning_benchmark_smoke(tmp_path):
     closed = ["--closed-loop-episodes", "3", "--closed-loop-steps", "2", "--closed-loop-chunk"]
     report = bench.main(
         [
-            *("--presets", "tiny", "--tokens", "8", "--costs", "latent", "pixel"),
-            *("--heads", "factorized", "--repeats", "2", "--budget-s", "0", *sizes),
+            *("--presets", "tiny", "--tokens", "8", "--costs", "latent", "--heads", "factorized"),
+            *("--repeats", "2", "--budget-s", "0", "--ceiling-size", "32", *sizes),
             *(*closed, "2", "--closed-loop-preset", "tiny", "--closed-loop-head", "factorized"),
-            *("--xla-backend-opt-level", "0", "--out", str(out)),
+            *("--xla-backend-opt-level", "0", "--no-xla-compiled", "--out", str(out)),
         ]
     )
-    assert json.loads(out.read_text()) == report
+    assert json.loads(out.read_text()) == json.loads(json.dumps(report))
     assert report["platform"] == "cpu" and report["args"]["repeats"] == 2
-    rows = report["results"]
-    assert [(r["tokens"], r["tokenizer"], r["cost"]) for r in rows] == [
-        (8, "compact", "latent"),
-        (8, "compact", "pixel"),
-    ]
-    for r in rows:
-        assert r["error"] is None, r["error"]
-        assert (r["population"], r["rollouts"], r["horizon"], r["head"]) == (
-            _P,
-            _M,
-            2,
-            "factorized",
-        )
-        assert r["preset"] == "tiny" and r["wm_params"] > 0 and r["tok_params"] > 0
+    assert (tmp_path / "planning_breakdown.png").exists()
+    (r,) = report["results"]
+    assert (r["tokens"], r["tokenizer"], r["cost"], r["error"]) == (8, "compact", "latent", None)
+    assert (r["population"], r["rollouts"], r["horizon"], r["head"]) == (_P, _M, 2, "factorized")
+    assert r["size"] == "tiny" and r["wm_params"] > 0 and r["tok_params"] > 0
+    for t in (r["act"], r["parts"]["rollout"]):
         for name in ("median_ms", "min_ms", "max_ms", "compile_s"):
-            assert _positive(r["act"][name]), name
-            assert _positive(r["rollout"][name]), name
-        assert r["act"]["min_ms"] <= r["act"]["median_ms"] <= r["act"]["max_ms"]
-        assert r["act"]["repeats"] == 2 and r["rollout"]["batch"] == _P * _M
-        assert math.isfinite(r["rest_ms"]) and r["breakdown_skipped"] is None
-    assert rows[0]["decode"] is None
-    assert _positive(rows[1]["decode"]["median_ms"]) and rows[1]["decode"]["batch"] == _P * _M
-    # the rollout is timed once per (preset, tokens, head) and shared by both costs
-    assert rows[0]["rollout"] == rows[1]["rollout"]
+            assert _positive(t[name]), name
+    assert r["act"]["min_ms"] <= r["act"]["median_ms"] <= r["act"]["max_ms"]
+    assert r["act"]["repeats"] == 2 and r["rows"] == _P * _M
+    assert math.isfinite(r["rest_ms"]) and r["breakdown_skipped"] is None
 
     c = report["closed_loop"]
     assert (c["episodes"], c["episodes_run"], c["chunk"], c["chunks"]) == (3, 4, 2, 2)
@@ -65,16 +55,16 @@ def test_planning_benchmark_smoke(tmp_path):
 
 def test_repeats_budget_and_tokenizer_spec():
     x = jnp.ones(4)
-    t = bench._timed(lambda a: a + 1, x, repeats=10, budget_s=1e-12)  # every call over budget
-    assert t["repeats"] == bench.MIN_REPEATS and _positive(t["median_ms"])
-    assert bench._timed(lambda a: a + 1, x, repeats=4, budget_s=0)["repeats"] == 4
+    t = timing.timed_program(lambda a: a + 1, x, repeats=10, budget_s=1e-12)  # all over budget
+    assert t["repeats"] == timing.MIN_REPEATS and _positive(t["median_ms"])
+    assert timing.timed_program(lambda a: a + 1, x, repeats=4, budget_s=0)["repeats"] == 4
 
-    assert bench.tokenizer_spec("small", 8, "float32") == (
+    assert models.tokenizer_spec("small", 8, "float32") == (
         "compact",
         {"num_tokens": 8, "dtype": "float32"},
     )
     for preset, tokens, grid in (("small", 64, 8), ("small", 256, 16), ("paper", 64, 8)):
-        kind, overrides = bench.tokenizer_spec(preset, tokens, "float32")
+        kind, overrides = models.tokenizer_spec(preset, tokens, "float32")
         config = tok_registry.make_config(kind, preset, **overrides)  # validates the levels
         assert kind == "target" and config.grid == grid, (preset, tokens)
-    assert bench.tokenizer_spec("paper", 64, "float32")[1]["channel_mult"] == (1, 1, 2, 2, 4, 4)
+    assert models.tokenizer_spec("paper", 64, "float32")[1]["channel_mult"] == (1, 1, 2, 2, 4, 4)

@@ -1,0 +1,126 @@
+"""The FLOP counter against a hand count and against XLA's own count (CPU, batch 1 and 3).
+
+XLA's matrix products (`dot`s of the lowered HLO) must equal the analytic count exactly; its
+total count is a little higher because it also counts elementwise work (LayerNorm, GELU,
+softmax, modulate, residuals, biases) at ~1 FLOP an element: O(C) a token against the
+matmuls' O(C^2), so a few per cent at width 32 and well under 1 % at 384.
+"""
+
+import jax
+import jax.numpy as jnp
+import pytest
+
+from wmplan.bench import flops, xla
+from wmplan.planning.agent import AgentConfig
+from wmplan.tokenizers import registry as tok_registry
+from wmplan.world_models import registry as wm_registry
+
+_KEY = jax.random.key(0)
+
+
+def _abstract(init, *args):
+    return jax.eval_shape(init, *args)
+
+
+def test_one_layer_by_hand():
+    # N = 4 tokens, tau = 2 (S = 8 history tokens), C = 8, F = 16, one block, A = 3,
+    # factorised head over levels (2, 2): 4 outputs a token.
+    wm = wm_registry.make_world_model(
+        "nav",
+        "tiny",
+        num_tokens=4,
+        context=2,
+        dim=8,
+        mlp_dim=16,
+        depth=1,
+        heads=2,
+        levels=(2, 2),
+        vocab_size=4,
+        head="factorized",
+    )
+    parts = flops.nav_iteration(wm.config, batch=1)
+    assert parts == {
+        "cond": 2 * (3 * 8 + 8 * 8) + 2 * (256 * 8 + 8 * 8),  # 4400: action + time MLPs
+        "modulation": 2 * 8 * 72 + 2 * 8 * 16,  # 1408: 9 chunks in the block, 2 final
+        "self_proj": 4 * 2 * 4 * 8 * 8,  # 2048: Q, K, V, out over 4 tokens
+        "self_attn": 2 * (2 * 4 * 4 * 8),  # 512: scores 4x4 per channel, then values
+        "cross_proj": 2 * 2 * 4 * 8 * 8,  # 1024: query + out
+        "cross_attn": 2 * (2 * 4 * 8 * 8),  # 1024: 4 queries x 8 history keys
+        "mlp": 2 * 2 * 4 * 8 * 16,  # 2048
+        "head": 2 * 4 * 8 * 4,  # 256
+    }
+    assert sum(parts.values()) == 12_720
+    assert flops.nav_history(wm.config, batch=1) == 2 * 8 * 8 * 16  # K and V of 8 tokens
+    assert flops.nav_rollout(wm.config, 1, horizon=3, steps=2)["total"] == 3 * (2048 + 2 * 12_720)
+    check = xla.check_nav(wm, _abstract(wm.init, _KEY), batch=1)
+    assert check["iteration"]["lowered_dots"] == 12_720
+    assert check["history"]["lowered_dots"] == 2048
+
+
+@pytest.mark.parametrize(
+    "preset, overrides, max_ratio",
+    [
+        ("tiny", {}, 1.10),  # width 32: ~8 % elementwise in the history; the head dominates
+        ("tiny", {"head": "factorized"}, 1.10),
+        (
+            "tiny",
+            dict(depth=2, dim=128, mlp_dim=512, heads=4, num_tokens=16, head="factorized"),
+            1.03,
+        ),
+    ],
+)
+def test_nav_against_xla(preset, overrides, max_ratio):
+    wm = wm_registry.make_world_model("nav", preset, **overrides)
+    params = _abstract(wm.init, _KEY)
+    for batch in (1, 3):
+        check = xla.check_nav(wm, params, batch=batch, compiled=batch == 1)
+        for name, c in check.items():
+            assert c["lowered_dots"] == c["analytic"], (name, batch)
+            assert 1.0 <= c["ratio"] <= max_ratio, (name, batch, c["ratio"])
+            if batch == 1:  # the optimised program's count (CPU: sane, close to the lowered)
+                assert 1.0 <= c["compiled"] / c["analytic"] <= max_ratio + 0.05, name
+
+
+@pytest.mark.parametrize("kind", ["target", "compact"])
+def test_tokenizers_against_xla(kind):
+    tok = tok_registry.make_tokenizer(kind, "tiny")
+    images = jax.ShapeDtypeStruct((1, tok.image_size, tok.image_size, 3), jnp.uint8)
+    check = xla.check_tokenizer(tok, _abstract(tok.init, _KEY, images))
+    for name, c in check.items():
+        # conv taps on the zero padding are not counted, as in XLA; GroupNorm etc. is extra
+        assert 1.0 <= c["ratio"] <= 1.10, (name, c)
+    if kind == "compact":  # D_compact has no convolutions: its products are all dots
+        assert check["decoder_pass"]["lowered_dots"] == check["decoder_pass"]["analytic"]
+
+
+def test_taps_and_hlo_dots():
+    assert flops._taps(8, 3) == 22  # 8 outputs x 3 taps, minus one at each border
+    assert flops._taps(8, 3, stride=2) == 11  # 4 outputs, padding (0, 1): the last tap reads it
+    assert flops._taps(8, 1) == 8
+    x = jax.ShapeDtypeStruct((2, 3, 4), jnp.float32)
+    w = jax.ShapeDtypeStruct((4, 5), jnp.float32)
+    got = xla.xla_flops(lambda a, b: jnp.einsum("bij,jk->bik", a, b), x, w)
+    assert got["lowered_dots"] == 2 * 2 * 3 * 4 * 5
+    # both HLO printers: operands by name (shapes on their own lines) or with inline shapes
+    by_name = "  a = f32[2,3]{1,0} parameter(0)\n  ROOT d = f32[2,5]{1,0} dot(a, b), " + (
+        "lhs_contracting_dims={1}, rhs_contracting_dims={0}"
+    )
+    inline = "  %d = f32[2,5]{1,0} dot(f32[2,3]{1,0} %a, f32[3,5]{1,0} %b), " + (
+        "lhs_contracting_dims={1}, rhs_contracting_dims={0}"
+    )
+    assert xla.hlo_dot_flops(by_name) == xla.hlo_dot_flops(inline) == 2 * 2 * 3 * 5
+
+
+def test_plan_sums_its_parts():
+    tok = tok_registry.make_tokenizer("compact", "tiny")
+    wm = wm_registry.for_tokenizer("nav", "tiny", tok, 3)
+    cfg = AgentConfig(population=4, elites=2, rollouts=2, horizon=3, iterations=2, cost="pixel")
+    f = flops.plan(tok, wm, cfg, agents=5)
+    rows = 5 * 4 * 2
+    roll = flops.nav_rollout(wm.config, rows, 3)
+    assert f.rollout == 2 * roll["total"]  # two CEM iterations
+    assert f.encode == flops.compact_encode(tok.config, 5)
+    assert f.decode == 2 * flops.compact_decode(tok.config, rows)  # the final frames only
+    assert f.total == f.encode + f.rollout + f.decode
+    latent = flops.plan(tok, wm, AgentConfig(cost="latent"))
+    assert latent.decode == 0.0

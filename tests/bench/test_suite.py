@@ -1,0 +1,195 @@
+"""CPU smoke tests of the latency suite (`wmplan bench ...`): tiny models, tiny plans, two
+repeats, XLA's backend optimisation lowered; numbers must be sane, files must be written."""
+
+import json
+import math
+import subprocess
+import sys
+
+import pytest
+
+from wmplan import cli
+from wmplan.bench import ceiling, sweeps, timing
+from wmplan.bench import cli as bench_cli
+
+_PLAN = (
+    "--preset",
+    "tiny",
+    "--tokens",
+    "8",
+    "--heads",
+    "factorized",
+    "--population",
+    "4",
+    "--elites",
+    "2",
+    "--rollouts",
+    "2",
+    "--horizon",
+    "2",
+)
+_FAST = (
+    "--repeats",
+    "2",
+    "--budget-s",
+    "0",
+    "--ceiling-size",
+    "64",
+    "--xla-backend-opt-level",
+    "0",
+)
+
+
+def _positive(x) -> bool:
+    return isinstance(x, int | float) and math.isfinite(x) and x > 0
+
+
+def _timing_ok(t: dict) -> None:
+    assert t["repeats"] == 2 and t["min_ms"] <= t["median_ms"] <= t["max_ms"]
+    assert t["p10_ms"] <= t["p90_ms"] and _positive(t["compile_s"])
+
+
+def test_planning_breakdown(tmp_path, capsys):
+    ate = tmp_path / "planning_summary.json"  # rows as compact_nav writes them
+    ate.write_text(json.dumps([{"tokenizer": "compact8", "num_tokens": 8, "ate": 1.5}]))
+    argv = ["bench", "planning", *_PLAN, "--costs", "latent", "pixel", *_FAST, "--no-xla-compiled"]
+    assert cli.main([*argv, "--out", str(tmp_path), "--ate-json", str(ate)]) == 0
+    out = capsys.readouterr().out
+    assert "act ms" in out and "x floor" in out  # the breakdown table
+    report = json.loads((tmp_path / "planning.json").read_text())
+    assert report["platform"] == "cpu" and report["jax"] and report["device"]
+    assert _positive(report["ceiling"]["bfloat16"]["tflops"])
+    rows = report["results"]
+    assert [(r["tokenizer"], r["tokens"], r["cost"]) for r in rows] == [
+        ("compact", 8, "latent"),
+        ("compact", 8, "pixel"),
+    ]
+    for r in rows:
+        assert r["error"] is None, r["error"]
+        assert (r["population"], r["rollouts"], r["horizon"], r["rows"]) == (4, 2, 2, 8)
+        _timing_ok(r["act"])
+        assert r["act"]["memory"]["total"] > r["act"]["memory"]["argument"] > 0
+        for name in ("encode", "rollout", "cost"):
+            _timing_ok(r["parts"][name])
+        assert math.isfinite(r["rest_ms"]) and r["breakdown_skipped"] is None
+        f = r["flops"]
+        assert f["total"] == f["encode"] + f["rollout"] + f["decode"] > 0
+        assert _positive(r["floor"]["floor_ms"]) and _positive(r["floor"]["over_floor"])
+        assert (
+            r["xla"]["rows"]["iteration"]["lowered_dots"]
+            == r["xla"]["rows"]["iteration"]["analytic"]
+        )
+        assert r["xla"]["batch1"]["iteration"]["compiled"] is None  # --no-xla-compiled
+    assert rows[0]["parts"]["decode"] is None and rows[0]["flops"]["decode"] == 0
+    _timing_ok(rows[1]["parts"]["decode"])
+    assert rows[1]["flops"]["decode"] > 0
+    # the rollout is timed once per models and shared by both costs
+    assert rows[0]["parts"]["rollout"] == rows[1]["parts"]["rollout"]
+    for name in ("breakdown", "tokens", "bubble"):
+        assert (tmp_path / f"planning_{name}.png").stat().st_size > 1000, name
+
+    # `bench report` merges the JSON of split runs into one table, JSON and set of pictures
+    merged = tmp_path / "merged"
+    one = str(tmp_path / "planning.json")
+    assert cli.main(["bench", "report", one, one, "--out", str(merged)]) == 0
+    both = json.loads((merged / "planning.json").read_text())
+    assert both["results"] == rows + rows and both["inputs"] == [one, one]
+    assert (merged / "planning_breakdown.png").exists()
+
+
+def test_parser_imports_no_jax():
+    code = "import sys, wmplan.cli; wmplan.cli.build_parser(); assert 'jax' not in sys.modules"
+    subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_sweeps(tmp_path):
+    argv = [
+        "bench",
+        "sweep",
+        *_PLAN,
+        "--sweeps",
+        "precision",
+        "--agreement-keys",
+        "2",
+        *_FAST,
+        "--no-xla-compiled",
+        "--out",
+        str(tmp_path),
+    ]
+    assert cli.main(argv) == 0
+    report = json.loads((tmp_path / "sweep_precision.json").read_text())
+    rows = report["results"]
+    assert [(r["sweep_value"], r["dtype"]) for r in rows] == [
+        ("float32", "float32"),
+        ("bfloat16", "bfloat16"),
+    ]
+    assert all(r["error"] is None and r["parts"] is None for r in rows)
+    a = rows[1]["agreement"]
+    assert a["keys"] == 2 and 0.0 <= a["same_best_index"] <= 1.0 and a["action_l2_max"] >= 0
+    assert a["weights"] == "random"
+    assert (tmp_path / "sweep_precision.png").stat().st_size > 1000
+
+
+@pytest.mark.parametrize("name", sorted(bench_cli.SWEEP_DEFAULTS))
+def test_sweep_points(name):
+    args = bench_cli.parser("sweep").parse_args(list(_PLAN))
+    value = sweeps.parse_values(name, None)[-1]
+    mspec, spec = sweeps.point(args, name, value, "tiny", 8, "factorized", "latent")
+    got = {
+        "population": spec.population,
+        "rollouts": spec.rollouts,
+        "horizon": spec.horizon,
+        "agents": spec.agents,
+        "wm_steps": mspec.wm_steps,
+        "size": mspec.size,
+        "precision": mspec.dtype,
+    }[name]
+    assert got == value
+    assert spec.rows == spec.agents * spec.population * spec.rollouts
+
+
+def test_train(tmp_path):
+    argv = [
+        "bench",
+        "train",
+        "--what",
+        "target",
+        "world-model",
+        "--preset",
+        "tiny",
+        "--tokens",
+        "8",
+        "--heads",
+        "factorized",
+        "--batch-size",
+        "2",
+        *_FAST,
+        "--out",
+        str(tmp_path),
+    ]
+    assert cli.main(argv) == 0
+    rows = json.loads((tmp_path / "train.json").read_text())["results"]
+    assert [(r["what"], r["tokens"]) for r in rows] == [("target", 64), ("world-model", 8)]
+    for r in rows:
+        assert r["error"] is None, r["error"]
+        _timing_ok(r["step"])
+        assert _positive(r["examples_per_s"]) and _positive(r["flops_per_step"])
+    assert rows[1]["tokens_per_s"] == pytest.approx(8 * rows[1]["examples_per_s"])
+
+
+def test_ceiling_and_floor(tmp_path):
+    report = ceiling.run(
+        bench_cli.parser("ceiling").parse_args(
+            ["--ceiling-size", "32", "--repeats", "2", "--out", str(tmp_path / "c.json")]
+        )
+    )
+    assert json.loads((tmp_path / "c.json").read_text()) == json.loads(json.dumps(report))
+    assert all(_positive(report["ceiling"][p]["tflops"]) for p in ceiling.PRECISIONS)
+    f = ceiling.against_floor(2e12, measured_ms=4.0, tflops=1.0)  # floor 2 s, measured 4 ms
+    assert f["floor_ms"] == pytest.approx(2000.0) and f["achieved_tflops"] == pytest.approx(500)
+    assert f["over_floor"] == pytest.approx(0.002) and f["fraction"] == pytest.approx(500)
+    assert ceiling.against_floor(0.0, 1.0, 1.0)["over_floor"] is None
+    assert timing.output_paths(tmp_path / "x.json", "planning")[1].endswith("x_")
+    assert timing.output_paths(tmp_path, "planning")[0] == tmp_path / "planning.json"
+    s = timing.summarize_ms([0.001, 0.003, 0.002])
+    assert (s["median_ms"], s["min_ms"], s["max_ms"], s["repeats"]) == (2.0, 1.0, 3.0, 3)

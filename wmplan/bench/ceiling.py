@@ -1,0 +1,94 @@
+"""The device's measured matmul ceiling: the compute floor a plan is compared with.
+
+One square matrix product of side `size` (default 8192 on an accelerator, 1024 on CPU) per
+precision, jitted, timed like every other program of the suite (compile excluded, median of
+`repeats`), 2 size^3 FLOPs a call:
+
+* "bfloat16": bf16 inputs and output (the accumulation is XLA's: f32 on GPU);
+* "float32": f32 at JAX's default precision, what an f32 model's matmuls run at (on
+  Ampere / Hopper GPUs XLA uses TF32 tensor cores for it);
+* "float32_highest": f32 at `Precision.HIGHEST` (full FP32 arithmetic), for reference.
+
+`floor(flops, ceiling, dtype)` is the time a program of that many matmul FLOPs would take at
+the ceiling of its compute dtype, and `against_floor` sets a measured time against it.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from wmplan.bench import timing
+
+PRECISIONS = ("bfloat16", "float32", "float32_highest")
+
+
+def default_size() -> int:
+    return 1024 if jax.default_backend() == "cpu" else 8192
+
+
+def matmul_ceiling(
+    size: int | None = None, *, repeats: int = 20, precisions=PRECISIONS
+) -> dict[str, Any]:
+    """{"size", "<precision>": {"tflops", "median_ms", ...}} for each of `precisions`."""
+    size = default_size() if size is None else size
+    out: dict[str, Any] = {"size": size, "flops_per_call": 2.0 * size**3}
+    for name in precisions:
+        dtype = jnp.bfloat16 if name == "bfloat16" else jnp.float32
+        precision = jax.lax.Precision.HIGHEST if name == "float32_highest" else None
+        ka, kb = jax.random.split(jax.random.key(0))
+        a = jax.random.normal(ka, (size, size), jnp.float32).astype(dtype)
+        b = jax.random.normal(kb, (size, size), jnp.float32).astype(dtype)
+        t = timing.timed_program(
+            lambda x, y, p=precision: jnp.dot(x, y, precision=p), a, b, repeats=repeats
+        )
+        t.pop("memory")
+        out[name] = {**t, "tflops": out["flops_per_call"] / (t["median_ms"] * 1e-3) / 1e12}
+        del a, b
+    return out
+
+
+def ceiling_tflops(ceiling: dict[str, Any] | None, dtype: str) -> float | None:
+    """The measured TFLOP/s of a compute dtype ("float32" | "bfloat16"), or None."""
+    if not ceiling or dtype not in ceiling:
+        return None
+    return ceiling[dtype]["tflops"]
+
+
+def against_floor(flops: float, measured_ms: float | None, tflops: float | None) -> dict:
+    """{"floor_ms", "over_floor" (measured / floor), "achieved_tflops", "fraction"} of a
+    program of `flops` matmul FLOPs measured at `measured_ms`, against a `tflops` ceiling."""
+    out: dict[str, float | None] = {
+        "floor_ms": None,
+        "over_floor": None,
+        "achieved_tflops": None,
+        "fraction": None,
+    }
+    if measured_ms:
+        out["achieved_tflops"] = flops / (measured_ms * 1e-3) / 1e12
+    if tflops:
+        out["floor_ms"] = flops / (tflops * 1e12) * 1e3
+        if measured_ms and flops > 0:
+            out["over_floor"] = measured_ms / out["floor_ms"]
+            out["fraction"] = out["achieved_tflops"] / tflops
+    return out
+
+
+def run(args) -> dict:
+    """`wmplan bench ceiling`: the three ceilings, printed and written to `ceiling.json`."""
+    json_path, _ = timing.output_paths(args.out, "ceiling")
+    report = {**timing.report_header(), "args": timing.arguments(args)}
+    report["ceiling"] = c = matmul_ceiling(args.ceiling_size or None, repeats=args.repeats)
+    print(f"device: {report['device']} ({report['platform']}), jax {report['jax']}")
+    for name in PRECISIONS:
+        t = c[name]
+        print(
+            f"{name:16s} {c['size']}^3: {t['median_ms']:9.3f} ms (p10 {t['p10_ms']:.3f}, "
+            f"p90 {t['p90_ms']:.3f}) = {t['tflops']:8.2f} TFLOP/s"
+        )
+    timing.write_json(report, json_path)
+    if json_path:
+        print("wrote", json_path)
+    return report

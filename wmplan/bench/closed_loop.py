@@ -1,0 +1,104 @@
+"""Closed-loop planning throughput: E held-out nav episodes x T steps of MPC in MJX.
+
+`mpc.make_closed_loop` with the `--closed-loop-*` agent, vmapped over a chunk of episodes per
+jitted call (the chunk is halved on an out-of-memory error). The first chunk compiles (its
+time, which includes one chunk's run, is `compile_s`); then all E episodes run as
+ceil(E / chunk) calls, timed together: wall time, episodes/s and acts/s. No further chunk
+starts after `--closed-loop-max-s` (then `stopped_early`, and the rate is over the chunks
+that ran). Memory grows linearly with the chunk: XLA's CPU memory analysis of the `small`
+8-token, T = 32 program puts its temporaries at ~1 GB an episode with the full head
+([240, 8, 64,000] f32 logits per unmasking iteration) and ~0.4 GB with the factorised one,
+so the default chunk of 32 fits an 80 GB card with either.
+"""
+
+from __future__ import annotations
+
+import time
+
+import jax
+import numpy as np
+
+from wmplan.bench.models import ModelSpec, build
+from wmplan.envs import registry as env_registry
+from wmplan.planning import mpc
+from wmplan.planning.agent import Agent
+
+GOAL_EPISODES, GOAL_WALL_S = 1000, 120.0  # issue 5's "1,000 episodes in <= 2 minutes"
+
+
+def is_oom(e: Exception) -> bool:
+    text = str(e)
+    return "RESOURCE_EXHAUSTED" in text or "out of memory" in text.lower()
+
+
+def bench_closed_loop(args, agent_config, options) -> dict:
+    """E episodes x T steps of closed-loop MPC on held-out nav layouts (module docstring)."""
+    spec = ModelSpec(
+        size=args.closed_loop_preset,
+        tokens=args.closed_loop_tokens,
+        head=args.closed_loop_head,
+        dtype=args.dtype,
+        wm_steps=args.wm_steps,
+        steps_cap=args.wm_steps_cap or None,
+        tokenizer_preset=args.tokenizer_preset,
+    )
+    m = build(spec, args.seed)
+    agent = Agent(m.tok, m.tok_params, m.wm, m.wm_params, agent_config, compiler_options=options)
+    env = env_registry.make("nav", image_size=agent.image_size, layout_split="heldout")
+    episodes, steps = args.closed_loop_episodes, args.closed_loop_steps
+    chunk, halved = max(1, min(args.closed_loop_chunk, episodes)), []
+    k_compile, key = jax.random.split(jax.random.key(args.seed + 1))
+    while True:
+        run = mpc.make_closed_loop(
+            env, agent, episodes=chunk, max_steps=steps, compiler_options=options
+        )
+        try:
+            t0 = time.perf_counter()
+            jax.block_until_ready(run(k_compile))
+            compile_s = time.perf_counter() - t0
+            break
+        except Exception as e:
+            if not is_oom(e) or chunk == 1:
+                raise
+            halved.append(chunk)
+            chunk //= 2
+    planned = -(-episodes // chunk)
+    outs, t0 = [], time.perf_counter()
+    for i in range(planned):
+        outs.append(jax.block_until_ready(run(jax.random.fold_in(key, i))))
+        if 0 < args.closed_loop_max_s < time.perf_counter() - t0:
+            break  # out of time: the rate so far is still a measurement
+    wall = time.perf_counter() - t0
+    success = np.concatenate([np.asarray(o["success"]) for o in outs])
+    nonfinite = np.concatenate([np.asarray(o["all_nonfinite"]) for o in outs])
+    chunks = len(outs)
+    run_episodes = chunks * chunk
+    if run_episodes >= GOAL_EPISODES:
+        meets_goal = wall <= GOAL_WALL_S
+    else:  # stopped early after the goal's time: not met; too few episodes asked: unknown
+        meets_goal = False if chunks < planned and wall > GOAL_WALL_S else None
+    return {
+        "preset": spec.size,
+        "tokenizer": m.kind,
+        "tokens": spec.tokens,
+        "head": spec.head,
+        "cost": agent_config.cost,
+        "population": agent_config.population,
+        "rollouts": agent_config.rollouts,
+        "horizon": agent_config.horizon,
+        "episodes": episodes,
+        "episodes_run": run_episodes,  # whole chunks: >= episodes unless stopped early
+        "steps": steps,
+        "chunk": chunk,
+        "chunks": chunks,
+        "stopped_early": chunks < planned,  # --closed-loop-max-s reached
+        "chunk_halved_from": halved,  # chunk sizes that ran out of memory
+        "compile_s": compile_s,  # first chunk: compile + one chunk's run
+        "wall_s": wall,
+        "episodes_per_s": run_episodes / wall,
+        "acts_per_s": run_episodes * steps / wall,
+        "wall_s_per_1000_episodes": wall * GOAL_EPISODES / run_episodes,
+        "meets_goal": meets_goal,  # the goal; None: fewer than 1,000 episodes asked
+        "success_rate": float(success.mean()),  # random weights: not a planning result
+        "all_nonfinite_steps": int(nonfinite.sum()),
+    }

@@ -1,0 +1,195 @@
+"""Pictures of the latency suite (matplotlib, Agg): written beside the JSON of a run.
+
+* `breakdown`: per plan, the act and its parts (encode, rollout, decode, cost, rest) as
+  grouped horizontal bars on a log axis (CompACT Fig. 1);
+* `latency_vs_tokens`: act latency (median, p10-p90 bars) against tokens per frame, one line
+  per (size, head, cost), the compute floor dashed;
+* `sweep`: act latency against the swept setting, with the floor, and the plan's peak memory;
+* `bubble`: planning quality (ATE) against latency, bubble area = peak memory (CompACT
+  Fig. 8), when a planning-quality JSON is given (`load_ate`).
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import re
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.patches import Patch  # noqa: E402
+
+_PARTS = ("encode", "rollout", "decode", "cost", "rest")
+
+
+def _ok(rows: list[dict]) -> list[dict]:
+    return [r for r in rows if not r.get("error") and r.get("act")]
+
+
+def _label(r: dict) -> str:
+    return f"{r['size']} {r['tokenizer']}-{r['tokens']} {r['head'][:4]} {r['cost']}"
+
+
+def _save(fig, path: str) -> str:
+    pathlib.Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def breakdown(rows: list[dict], path: str) -> str | None:
+    """Grouped bars of act / parts per plan (ms, log axis)."""
+    rows = _ok(rows)
+    if not rows:
+        return None
+    fig, ax = plt.subplots(figsize=(10, 1.1 * len(rows) + 1.5))
+    names = ("act", *_PARTS)
+    height = 0.8 / len(names)
+    for i, r in enumerate(rows):
+        values = {"act": r["act"]["median_ms"], "rest": r.get("rest_ms")}
+        for name in _PARTS[:-1]:
+            t = (r.get("parts") or {}).get(name)
+            values[name] = t["median_ms"] if t else None
+        for j, name in enumerate(names):
+            v = values.get(name)
+            if v is not None and v > 0:  # rest can be < 0 within timing noise
+                ax.barh(i + j * height, v, height, color=f"C{j}")
+    ax.set_yticks([i + 0.4 - height / 2 for i in range(len(rows))], [_label(r) for r in rows])
+    ax.invert_yaxis()
+    ax.set_xscale("log")
+    ax.set_xlabel("ms per plan (log)")
+    ax.set_title("Planning latency breakdown (one act; rest = CEM + overhead)")
+    handles = [Patch(color=f"C{j}", label=name) for j, name in enumerate(names)]
+    ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
+    return _save(fig, path)
+
+
+def latency_vs_tokens(rows: list[dict], path: str) -> str | None:
+    """Act latency vs tokens per frame, one line per (size, head, cost, dtype)."""
+    rows = _ok(rows)
+    if not rows:
+        return None
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        groups.setdefault((r["size"], r["head"], r["cost"], r["dtype"]), []).append(r)
+    for i, (key, rs) in enumerate(sorted(groups.items())):
+        rs = sorted(rs, key=lambda r: r["tokens"])
+        x = [r["tokens"] for r in rs]
+        y = [r["act"]["median_ms"] for r in rs]
+        err = [
+            [v - r["act"]["p10_ms"] for v, r in zip(y, rs, strict=True)],
+            [r["act"]["p90_ms"] - v for v, r in zip(y, rs, strict=True)],
+        ]
+        ax.errorbar(x, y, yerr=err, marker="o", color=f"C{i}", label=" ".join(key), capsize=3)
+        floor = [(r.get("floor") or {}).get("floor_ms") for r in rs]
+        if all(f is not None for f in floor):
+            ax.plot(x, floor, "--", color=f"C{i}", alpha=0.6)
+    ax.set_xscale("log", base=2)
+    ax.set_yscale("log")
+    ax.set_xlabel("tokens per frame")
+    ax.set_ylabel("ms per plan (dashed: FLOPs / matmul ceiling)")
+    ax.legend(fontsize=8)
+    ax.set_title("Plan latency vs tokens")
+    return _save(fig, path)
+
+
+def sweep(rows: list[dict], name: str, path: str) -> str | None:
+    """Act latency (and floor) and peak memory against the swept setting `name`."""
+    rows = [r for r in _ok(rows) if r.get("sweep") == name]
+    if not rows:
+        return None
+    values = [r["sweep_value"] for r in rows]
+    numeric = all(isinstance(v, int | float) for v in values)
+    x = values if numeric else list(range(len(values)))
+    fig, (ax, mem) = plt.subplots(1, 2, figsize=(10, 4))
+    y = [r["act"]["median_ms"] for r in rows]
+    err = [
+        [v - r["act"]["p10_ms"] for v, r in zip(y, rows, strict=True)],
+        [r["act"]["p90_ms"] - v for v, r in zip(y, rows, strict=True)],
+    ]
+    ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label="measured (median, p10-p90)")
+    floor = [(r.get("floor") or {}).get("floor_ms") for r in rows]
+    if all(f is not None for f in floor):
+        ax.plot(x, floor, "--", label="floor: FLOPs / matmul ceiling")
+    total = [r["act"]["memory"]["total"] for r in rows]
+    if all(t is not None for t in total):
+        mem.plot(x, [t / 2**20 for t in total], marker="s", label="XLA memory analysis")
+    peaks = [r.get("device_peak_bytes") for r in rows]
+    if any(p is not None for p in peaks):
+        xs = [xi for xi, p in zip(x, peaks, strict=True) if p is not None]
+        mem.plot(xs, [p / 2**20 for p in peaks if p is not None], "^", label="device peak")
+    for a in (ax, mem):
+        a.set_xlabel(name)
+        if numeric and min(values) > 0 and max(values) / min(values) >= 8:
+            a.set_xscale("log", base=2)
+        if not numeric:
+            a.set_xticks(x, [str(v) for v in values])
+        a.legend(fontsize=8)
+    ax.set_yscale("log")
+    ax.set_ylabel("ms per plan")
+    mem.set_ylabel("MiB per plan")
+    base = rows[0]
+    fig.suptitle(
+        f"sweep {name}: {base['size']} {base['tokenizer']}-{base['tokens']} "
+        f"{base['head']} {base['cost']} (device: {base.get('device', '')})"
+    )
+    return _save(fig, path)
+
+
+def load_ate(path: str | pathlib.Path) -> dict[tuple[str, int], float]:
+    """ATE per (tokenizer kind, tokens) from a `planning_summary.json` (a list of rows with
+    "tokenizer" such as "target" / "compact16", "num_tokens" or "tokens", and "ate"), or
+    {"rows": [...]} of such rows."""
+    data = json.loads(pathlib.Path(path).read_text())
+    rows = data.get("rows", data) if isinstance(data, dict) else data
+    out = {}
+    for r in rows:
+        kind = re.sub(r"\d+$", "", str(r["tokenizer"]))
+        out[(kind, int(r.get("num_tokens", r.get("tokens"))))] = float(r["ate"])
+    return out
+
+
+def bubble(rows: list[dict], ate: dict[tuple[str, int], float], path: str) -> str | None:
+    """ATE vs plan latency, bubble area ~ peak memory (CompACT Fig. 8)."""
+    pts = [
+        (r, ate[(r["tokenizer"], r["tokens"])])
+        for r in _ok(rows)
+        if (r["tokenizer"], r["tokens"]) in ate
+    ]
+    if not pts:
+        return None
+    fig, ax = plt.subplots(figsize=(7, 5))
+    mems = [r.get("device_peak_bytes") or r["act"]["memory"]["total"] or 0 for r, _ in pts]
+    biggest = max(mems) or 1
+    for i, ((r, a), m) in enumerate(zip(pts, mems, strict=True)):
+        ax.scatter(r["act"]["median_ms"], a, s=80 + 2000 * m / biggest, alpha=0.5, color=f"C{i}")
+        ax.annotate(
+            f"{_label(r)}\n{m / 2**30:.2f} GiB",
+            (r["act"]["median_ms"], a),
+            fontsize=7,
+            ha="center",
+            va="center",
+        )
+    ax.set_xscale("log")
+    ax.margins(0.2)
+    ax.set_xlabel("ms per plan (log)")
+    ax.set_ylabel("ATE (m)")
+    ax.set_title("ATE vs planning latency; bubble area = peak memory")
+    return _save(fig, path)
+
+
+def planning_plots(report: dict[str, Any], prefix: str, ate_json: str | None = None) -> list:
+    """The pictures of a `bench planning` report; returns the paths written."""
+    rows = [{**r, "device": report.get("device")} for r in report["results"]]
+    paths = [
+        breakdown(rows, prefix + "breakdown.png"),
+        latency_vs_tokens(rows, prefix + "tokens.png"),
+    ]
+    if ate_json:
+        paths.append(bubble(rows, load_ate(ate_json), prefix + "bubble.png"))
+    return [p for p in paths if p]

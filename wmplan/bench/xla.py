@@ -1,0 +1,185 @@
+"""XLA's FLOP count of the loop-free pieces of a plan, to check `wmplan.bench.flops` with.
+
+`xla_flops(fn, *args)` is XLA's count of a jitted function: the `lowered` one (HLO before
+optimisation; device-independent, cheap: nothing compiles, and abstract arguments cost no
+memory), its matrix products alone (`hlo_dot_flops`, read from the HLO text) and, if asked,
+the `compiled` one. XLA counts a `while` body once whatever its trip count, so only
+loop-free pieces compare: one unmasking iteration from the history cache and the history
+K/V (`check_nav`), a tokenizer's encoder and one decoding pass (`check_tokenizer`). On GPU
+the compiled count undercounts large batches (the matrix products that became cuBLAS custom
+calls are not counted; benchmarks/RESULTS.md), so the suite records every count and trusts
+the analytic one.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from wmplan.bench.flops import (
+    compact_decoder_pass,
+    encode,
+    nav_history,
+    nav_iteration,
+    target_decode,
+)
+
+
+def _first(cost: Any) -> dict | None:
+    if isinstance(cost, list | tuple):
+        cost = cost[0] if cost else None
+    return cost
+
+
+_INSTR = re.compile(r"^\s*(?:ROOT\s+)?%?(\S+)\s*=\s*\w+\[([\d,]*)\]\S*\s+(\w[\w-]*)\((.*)$")
+# the first operand: `name`, `%name` or, in newer HLO printers, `f32[2,3]{1,0} %name`
+_OPERAND = re.compile(r"^\s*(?:\w+\[([\d,]*)\]\S*\s+)?%?([\w.\-]+)")
+_CONTRACT = re.compile(r"lhs_contracting_dims=\{([\d,]*)\}")
+
+
+def _dims(text: str) -> list[int]:
+    return [int(d) for d in text.split(",") if d]
+
+
+def hlo_dot_flops(hlo_text: str) -> float:
+    """2 x (output size) x (contracted size) summed over the `dot`s of HLO text: XLA's
+    matrix products alone, without its elementwise count (loop bodies counted once)."""
+    shapes: dict[str, list[int]] = {}
+    total = 0.0
+    for line in hlo_text.splitlines():
+        m = _INSTR.match(line)
+        if not m:
+            continue
+        name, dims, op, rest = m.groups()
+        shapes[name] = _dims(dims)
+        if op != "dot":
+            continue
+        operand, contract = _OPERAND.match(rest), _CONTRACT.search(rest)
+        lhs = None
+        if operand:
+            lhs = (
+                _dims(operand.group(1))
+                if operand.group(1) is not None
+                else shapes.get(operand.group(2))
+            )
+        if lhs is None or contract is None:
+            raise ValueError(f"cannot read the operands of HLO dot: {line.strip()[:200]}")
+        k = math.prod(lhs[int(i)] for i in contract.group(1).split(",") if i)
+        total += 2.0 * math.prod(shapes[name]) * k
+    return total
+
+
+def xla_flops(fn, *args, compiled: bool = False) -> dict[str, float | None]:
+    """XLA's FLOP count of `jax.jit(fn)(*args)`: {"lowered", "lowered_dots", "compiled"}.
+
+    `lowered` is the analysis of the unoptimised HLO (no compile; what the program asks for,
+    elementwise work included); `lowered_dots` its matrix products alone (`hlo_dot_flops`;
+    convolutions are not in it); `compiled` (only when asked: it compiles) is the optimised
+    program's, which on GPU misses the matrix products that became cuBLAS calls. None where
+    the backend gives no count. Loop bodies are counted once (see the module docstring).
+    """
+    out: dict[str, float | None] = {"lowered": None, "lowered_dots": None, "compiled": None}
+    lowered = jax.jit(fn).lower(*args)
+    try:
+        out["lowered"] = float(_first(lowered.cost_analysis())["flops"])
+    except Exception:  # optional on some backends / versions
+        pass
+    try:
+        out["lowered_dots"] = hlo_dot_flops(lowered.as_text(dialect="hlo"))
+    except Exception:  # no count: leave it None
+        pass
+    if compiled:
+        try:
+            out["compiled"] = float(_first(lowered.compile().cost_analysis())["flops"])
+        except Exception:  # no count: leave it None
+            pass
+    return out
+
+
+def nav_iteration_fn(wm: Any):
+    """`(params, cache, action, tokens) -> logits`: one loop-free unmasking iteration."""
+    return lambda p, cache, a, t: wm.logits_from_cache(p, cache, a, t)
+
+
+def history_fn(wm: Any):
+    """`(params, history) -> HistoryCache`: the history K/V, loop-free."""
+    return lambda p, h: wm.history_cache(p, h)
+
+
+def _abstract(shape, dtype) -> jax.ShapeDtypeStruct:
+    return jax.ShapeDtypeStruct(shape, jnp.dtype(dtype))
+
+
+def check_nav(wm: Any, params: Any, batch: int = 1, *, compiled: bool = False) -> dict:
+    """Analytic vs XLA FLOPs of one unmasking iteration and of the history K/V at `batch`.
+
+    `params` may be abstract (`jax.eval_shape(wm.init, key)`): only shapes are needed, so
+    large batches cost no memory unless `compiled`.
+
+    Returns {"iteration": {"analytic", "lowered", "compiled", "ratio"}, "history": ...} with
+    ratio = XLA lowered / analytic (a little above 1: XLA also counts elementwise work).
+    """
+    cfg = wm.config
+    tau, n = cfg.context, cfg.num_tokens
+    history = _abstract((batch, tau, n), jnp.int32)
+    tokens = _abstract((batch, n), jnp.int32)
+    action = _abstract((batch, cfg.action_dim), jnp.float32)
+    cache = jax.eval_shape(history_fn(wm), params, history)
+    out = {}
+    for name, analytic, fn, args in (
+        (
+            "iteration",
+            sum(nav_iteration(cfg, batch).values()),
+            nav_iteration_fn(wm),
+            (params, cache, action, tokens),
+        ),
+        ("history", nav_history(cfg, batch), history_fn(wm), (params, history)),
+    ):
+        x = xla_flops(fn, *args, compiled=compiled)
+        ratio = x["lowered"] / analytic if x["lowered"] else None
+        out[name] = {"analytic": analytic, **x, "ratio": ratio}
+    return out
+
+
+def check_tokenizer(tok: Any, params: Any, batch: int = 1, *, compiled: bool = False) -> dict:
+    """Analytic vs XLA FLOPs of encoding and of one decoding pass (a compact tokenizer: one
+    D_compact pass and, separately, the target decoder; XLA counts the MaskGIT loop body
+    once, so the decode loop itself is not compared)."""
+    size = tok.image_size
+    images = _abstract((batch, size, size, 3), jnp.uint8)
+    cfg = tok.config
+    checks = [("encode", encode(tok, batch), tok.encode, (params, images))]
+    if hasattr(cfg, "encoder"):  # compact: one D_compact pass, then the target decoder
+        n, m, d = cfg.num_tokens, cfg.target.grid**2, len(cfg.levels)
+        codes = _abstract((batch, n, d), jnp.float32)
+        inputs = _abstract((batch, m), jnp.int32)
+        checks.append(
+            (
+                "decoder_pass",
+                compact_decoder_pass(cfg, batch),
+                lambda p, c, t: tok.target_logits(p, c, t),
+                (params, codes, inputs),
+            )
+        )
+        target, target_params = tok.target, params["target"]
+    else:
+        target, target_params = tok, params
+    tokens = _abstract((batch, target.num_tokens), jnp.int32)
+    checks.append(
+        (
+            "target_decode",
+            target_decode(target.config, batch),
+            lambda p, t: target.decode_float(p, t),
+            (target_params, tokens),
+        )
+    )
+    out = {}
+    for name, analytic, fn, args in checks:
+        x = xla_flops(fn, *args, compiled=compiled)
+        ratio = x["lowered"] / analytic if x["lowered"] else None
+        out[name] = {"analytic": analytic, **x, "ratio": ratio}
+    return out
