@@ -42,7 +42,87 @@ def _cmd_tasks(args) -> int:
     return 0
 
 
+def _add_parallel_flags(parser: argparse.ArgumentParser, *, training: bool) -> None:
+    """Flags for several devices and hosts (docs/scaling.md); without them nothing changes."""
+    g = parser.add_argument_group("devices and hosts (docs/scaling.md)")
+    scope = "every device of every host" if training else "this host's devices"
+    g.add_argument(
+        "--data-parallel",
+        action="store_true",
+        help=f"split each {'batch' if training else 'shard of episodes'} over {scope}",
+    )
+    g.add_argument(
+        "--devices",
+        type=int,
+        default=None,
+        metavar="N",
+        help="data parallel over the first N devices only (implies --data-parallel)",
+    )
+    if training:
+        g.add_argument(
+            "--fsdp",
+            action="store_true",
+            help="also split large parameters and their optimizer state over the devices "
+            "(implies --data-parallel)",
+        )
+    g.add_argument(
+        "--distributed",
+        action="store_true",
+        help="join the JAX distributed runtime, letting JAX detect the cluster (SLURM, Open "
+        "MPI) for whatever the three flags below and $JAX_* leave open",
+    )
+    g.add_argument(
+        "--coordinator", metavar="HOST:PORT", help="process 0's address ($JAX_COORDINATOR_ADDRESS)"
+    )
+    g.add_argument("--num-processes", type=int, help="processes, one per host ($JAX_NUM_PROCESSES)")
+    g.add_argument("--process-id", type=int, help="this process's index ($JAX_PROCESS_ID)")
+    g.add_argument(
+        "--local-device-ids",
+        metavar="I,J,...",
+        help="local devices this process uses (default all; under SLURM / Open MPI JAX "
+        "gives each process one GPU unless this is set)",
+    )
+
+
+def _parallel_setup(args, *, local: bool):
+    """Joins the distributed runtime (if asked or configured) and returns the mesh (or None).
+
+    Training (`local=False`) on several processes is always data parallel over every
+    process's devices; collection (`local=True`) uses this process's devices only.
+    """
+    from wmplan.train import sharding
+
+    ids = None
+    if args.local_device_ids:
+        try:
+            ids = [int(i) for i in args.local_device_ids.split(",")]
+        except ValueError:
+            raise ValueError(
+                f"--local-device-ids: expected comma-separated ints, got {args.local_device_ids!r}"
+            ) from None
+    _, processes = sharding.initialize_distributed(
+        args.coordinator,
+        args.num_processes,
+        args.process_id,
+        local_device_ids=ids,
+        auto_detect=args.distributed,
+    )
+    wanted = args.data_parallel or args.devices is not None or getattr(args, "fsdp", False)
+    if not wanted and (local or processes == 1):
+        return None
+    if args.devices is not None and args.devices < 1:
+        raise ValueError(f"--devices: expected an int >= 1, got {args.devices}")
+    return (sharding.local_mesh if local else sharding.make_mesh)(args.devices)
+
+
+def _primary() -> bool:
+    import jax
+
+    return jax.process_index() == 0
+
+
 def _cmd_collect(args) -> int:
+    mesh = _parallel_setup(args, local=True)
     from wmplan.data.collect import collect
 
     ds = collect(
@@ -54,7 +134,10 @@ def _cmd_collect(args) -> int:
         episodes_per_shard=args.episodes_per_shard,
         env_overrides=_parse_overrides(args.set),
         progress=not args.no_progress,
+        mesh=mesh,
     )
+    if not _primary():
+        return 0
     print(f"wrote {ds.num_episodes} episodes ({ds.num_frames} frames) to {args.out}")
     if args.preview:
         from wmplan.data.preview import save_dataset_preview
@@ -91,6 +174,7 @@ def _cmd_show(args) -> int:
 
 
 def _cmd_train_tokenizer(args) -> int:
+    mesh = _parallel_setup(args, local=False)
     from wmplan.train.tokenizer import TokenizerRun, train_tokenizer
 
     overrides = _parse_overrides(args.set)
@@ -108,11 +192,24 @@ def _cmd_train_tokenizer(args) -> int:
         log_every=args.log_every,
         ckpt_every=args.ckpt_every,
     )
-    _, _, history = train_tokenizer(args.data, args.out, run, progress=not args.no_progress)
+    _, _, history = train_tokenizer(
+        args.data,
+        args.out,
+        run,
+        progress=not args.no_progress,
+        mesh=mesh,
+        fsdp=args.fsdp,
+    )
+    _print_trained(f"{args.kind} tokenizer", history)
+    return 0
+
+
+def _print_trained(what: str, history: list) -> None:
+    if not _primary():
+        return
     last = history[-1] if history else {}
     shown = {k: round(v, 4) for k, v in last.items() if isinstance(v, float)}
-    print(f"trained {args.kind} tokenizer to step {last.get('step')}: {shown}")
-    return 0
+    print(f"trained {what} to step {last.get('step')}: {shown}")
 
 
 def _cmd_eval_tokenizer(args) -> int:
@@ -133,6 +230,7 @@ def _cmd_eval_tokenizer(args) -> int:
 
 
 def _cmd_train_world_model(args) -> int:
+    mesh = _parallel_setup(args, local=False)
     from wmplan.train.world_model import WorldModelRun, train_world_model
 
     overrides = _parse_overrides(args.set)
@@ -149,11 +247,43 @@ def _cmd_train_world_model(args) -> int:
         ckpt_every=args.ckpt_every,
     )
     _, _, history = train_world_model(
-        args.tokenizer, args.data, args.out, run, progress=not args.no_progress
+        args.tokenizer,
+        args.data,
+        args.out,
+        run,
+        progress=not args.no_progress,
+        mesh=mesh,
+        fsdp=args.fsdp,
     )
-    last = history[-1] if history else {}
-    shown = {k: round(v, 4) for k, v in last.items() if isinstance(v, float)}
-    print(f"trained {args.kind} world model to step {last.get('step')}: {shown}")
+    _print_trained(f"{args.kind} world model", history)
+    return 0
+
+
+def _cmd_train_idm(args) -> int:
+    mesh = _parallel_setup(args, local=False)
+    from wmplan.train.idm import IDMRun, train_idm
+
+    run = IDMRun(
+        preset=args.preset,
+        overrides=tuple(sorted(_parse_overrides(args.set).items())),
+        batch_size=args.batch_size,
+        steps=args.steps,
+        lr=args.lr,
+        frame_skip=args.frame_skip,
+        seed=args.seed,
+        log_every=args.log_every,
+        ckpt_every=args.ckpt_every,
+    )
+    _, _, history = train_idm(
+        args.tokenizer,
+        args.data,
+        args.out,
+        run,
+        progress=not args.no_progress,
+        mesh=mesh,
+        fsdp=args.fsdp,
+    )
+    _print_trained("IDM", history)
     return 0
 
 
@@ -247,6 +377,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--preview", help="also write a PNG of a few episodes here")
     s.add_argument("--no-progress", action="store_true")
+    _add_parallel_flags(s, training=False)
     s.set_defaults(fn=_cmd_collect)
 
     s = sub.add_parser("import", help="import an external dataset")
@@ -296,6 +427,7 @@ def build_parser() -> argparse.ArgumentParser:
         help="override a tokenizer config field, e.g. --set image_size=64",
     )
     t.add_argument("--no-progress", action="store_true")
+    _add_parallel_flags(t, training=True)
     t.set_defaults(fn=_cmd_train_tokenizer)
 
     w = tsub.add_parser("world-model", help="train a nav (CDiT) or manip (block-causal) model")
@@ -319,7 +451,31 @@ def build_parser() -> argparse.ArgumentParser:
         help="override a world-model config field, e.g. --set depth=4",
     )
     w.add_argument("--no-progress", action="store_true")
+    _add_parallel_flags(w, training=True)
     w.set_defaults(fn=_cmd_train_world_model)
+
+    d = tsub.add_parser("idm", help="train the inverse dynamics model on token pairs")
+    d.add_argument("--tokenizer", required=True, help="run directory of a trained tokenizer")
+    d.add_argument("--data", required=True, help="dataset directory (encoded to tokens once)")
+    d.add_argument("--out", required=True, help="run directory (resumes if it exists)")
+    d.add_argument("--preset", default="small", choices=["tiny", "small", "paper"])
+    d.add_argument("--steps", type=int, default=10_000)
+    d.add_argument("--batch-size", type=int, default=128)
+    d.add_argument("--lr", type=float, default=1e-4)
+    d.add_argument("--frame-skip", type=int, default=1)
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--log-every", type=int, default=100)
+    d.add_argument("--ckpt-every", type=int, default=1000)
+    d.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override an IDM config field, e.g. --set depth=2",
+    )
+    d.add_argument("--no-progress", action="store_true")
+    _add_parallel_flags(d, training=True)
+    d.set_defaults(fn=_cmd_train_idm)
 
     s = sub.add_parser("eval", help="evaluate trained models")
     esub = s.add_subparsers(dest="what", required=True)

@@ -28,6 +28,11 @@ The agent is duck typed: anything with ``params``, ``init_with(params, obs, goal
 state`` and ``act_with(params, state, obs, goal_obs, key) -> (action, state, info)`` (info
 with ``cost`` and ``all_nonfinite``) runs, e.g. `Agent` or
 `wmplan.planning.hierarchical.HierarchicalAgent`.
+
+Sharded (``mesh=``): the E episodes are split over the mesh's devices, each device running
+the scan of its E / n episodes (`wmplan.train.sharding.map_batch`, no communication inside
+the loop), and the metrics are gathered onto every device at the end. Every episode draws
+the same keys as without a mesh, so the metrics equal the one-device ones.
 """
 
 from __future__ import annotations
@@ -38,8 +43,10 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from wmplan.planning.agent import Agent
+from wmplan.train import sharding
 
 GoalFn = Callable[[Any], tuple[jax.Array, jax.Array]]
 PoseFn = Callable[[Any], jax.Array]
@@ -109,6 +116,7 @@ def make_closed_loop(
     error_fn: ErrorFn | None = None,
     record_images: int = 0,
     record_info: tuple[str, ...] = (),
+    mesh: jax.sharding.Mesh | None = None,
 ) -> Callable[[jax.Array], dict[str, jax.Array]]:
     """Build (and jit once) the closed-loop program ``run(key) -> metrics``.
 
@@ -132,6 +140,9 @@ def make_closed_loop(
         u8 [R, S, S, 3].
       record_info: keys of the agent's ``info`` to return per step, as ``info`` {key: [E, T,
         ...]} (e.g. ``("planner_action",)`` of a `HierarchicalAgent`).
+      mesh: a 1-D mesh (`wmplan.train.sharding.make_mesh`) to split the episodes over: each
+        device runs E / n of them; the metrics come back replicated on the mesh. None: one
+        device.
 
     Returns:
       ``run(key, params=None)``; the agent's parameters are arguments of the jitted program
@@ -149,7 +160,8 @@ def make_closed_loop(
 
     Raises:
       ValueError naming the argument: non-positive sizes or tolerance, no goal source, an
-      agent without ``params`` / ``init_with`` / ``act_with``.
+      agent without ``params`` / ``init_with`` / ``act_with``, `episodes` not divisible by
+      the mesh's device count.
     """
     for name, value in (("episodes", episodes), ("max_steps", max_steps)):
         if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
@@ -168,6 +180,10 @@ def make_closed_loop(
             f"agent must be a wmplan.planning.Agent (or have params, init_with and act_with, "
             f"like HierarchicalAgent); got {type(agent).__name__}"
         )
+    if mesh is not None:
+        if not isinstance(mesh, jax.sharding.Mesh):
+            raise ValueError(f"mesh must be a jax.sharding.Mesh or None; got {type(mesh).__name__}")
+        sharding.check_batch_divisible("episodes", episodes, mesh)
     goal_fn = default_goal_fn(env) if goal_fn is None else goal_fn
     pose_fn = default_pose_fn if pose_fn is None else pose_fn
     error_fn = goal_errors if error_fn is None else error_fn
@@ -183,9 +199,11 @@ def make_closed_loop(
     act = jax.vmap(agent.act_with, in_axes=(None, 0, 0, None, 0))
     init = jax.vmap(agent.init_with, in_axes=(None, 0, 0))
 
-    def run(params, key):
-        k_reset, k_act = jax.random.split(key)
-        env_state = jax.vmap(env.reset)(jax.random.split(k_reset, episodes))
+    def run_block(params, reset_keys, k_act, offset, n_img):
+        """Episodes `offset + [0, e)` of the E: reset_keys [e], their share of each step's
+        keys; the first `n_img` of them recorded. Metrics as `run`'s, without the rate."""
+        block = reset_keys.shape[0]
+        env_state = jax.vmap(env.reset)(reset_keys)
         goal_image, goal_pose = jax.vmap(goal_fn)(env_state)
         agent_state = init(params, env_state.obs["image"], goal_image)
         pose0 = poses_of(env_state)
@@ -195,6 +213,8 @@ def make_closed_loop(
         def body(carry, t):
             env_state, agent_state, done, first, min_dist = carry
             keys = jax.random.split(jax.random.fold_in(k_act, t), episodes)
+            if block != episodes:  # this block's keys: the same draws as without a mesh
+                keys = jax.lax.dynamic_slice_in_dim(keys, offset, block)
             action, agent_state, info = act(params, agent_state, env_state.obs["image"], None, keys)
             missing = [k for k in record_info if k not in info]
             if missing:
@@ -245,15 +265,45 @@ def make_closed_loop(
             "predicted_cost": per_step(out["cost"]),
             "all_nonfinite": per_step(out["all_nonfinite"]),
             "env_metrics": jax.tree.map(per_step, out["env_metrics"]),
-            "success_rate": jnp.mean(done.astype(jnp.float32)),
         }
 
-    jitted = jax.jit(
-        run, compiler_options=None if compiler_options is None else dict(compiler_options)
-    )
+    def run(params, key):
+        k_reset, k_act = jax.random.split(key)
+        reset_keys = jax.random.split(k_reset, episodes)
+        if mesh is None:
+            out = run_block(params, reset_keys, k_act, 0, n_img)
+        else:
+            block = episodes // mesh.size
+            per_device = min(n_img, block)  # each device records its first ones
+            axis = mesh.axis_names[0]
+
+            def device_block(params, reset_keys, k_act):
+                offset = jax.lax.axis_index(axis) * block
+                return run_block(params, reset_keys, k_act, offset, per_device)
+
+            split, whole = jax.sharding.PartitionSpec(axis), jax.sharding.PartitionSpec()
+            out = sharding.map_batch(device_block, mesh, (whole, split, whole), split)(
+                params, reset_keys, k_act
+            )
+            if n_img:  # episode i is recorded by device i // block, at i % block
+                i = np.arange(n_img)
+                picked = (i // block) * per_device + i % block
+                out["images"] = out["images"][picked]
+                out["goal_images"] = out["goal_images"][picked]
+        out["success_rate"] = jnp.mean(out["success"].astype(jnp.float32))
+        return out
+
+    options = None if compiler_options is None else dict(compiler_options)
+    if mesh is None:
+        jitted = jax.jit(run, compiler_options=options)
+        place = lambda tree: tree  # noqa: E731
+    else:
+        everywhere = sharding.replicated(mesh)
+        jitted = jax.jit(run, compiler_options=options, out_shardings=everywhere)
+        place = lambda tree: jax.device_put(tree, everywhere)  # noqa: E731
 
     def run_with(key: jax.Array, params: Any = None) -> dict[str, jax.Array]:
-        return jitted(agent.params if params is None else params, key)
+        return jitted(place(agent.params if params is None else params), place(key))
 
     return run_with
 
@@ -274,6 +324,7 @@ def closed_loop(
     error_fn: ErrorFn | None = None,
     record_images: int = 0,
     record_info: tuple[str, ...] = (),
+    mesh: jax.sharding.Mesh | None = None,
 ) -> dict[str, jax.Array]:
     """Run E closed-loop episodes of T steps (compiles once per call; reuse
     `make_closed_loop` to run many keys). Arguments and metrics: `make_closed_loop`."""
@@ -291,5 +342,6 @@ def closed_loop(
         error_fn=error_fn,
         record_images=record_images,
         record_info=record_info,
+        mesh=mesh,
     )
     return run(key)

@@ -15,6 +15,11 @@ reports and the next manager cleans up. The config travels inside the step direc
 step's state and config are committed together; `<dir>/config.json` is additionally written
 to a temporary file, fsynced and `os.replace`d.
 
+Several processes (multi-host): every process constructs the manager and calls `save` and
+`restore` (they are collective: each process writes and reads its own array shards, orbax
+commits the step from process 0 once all are written); `<dir>/config.json` is written by
+process 0 only. The directory must be on a filesystem every host sees.
+
 Restoring goes into an abstract tree (`jax.eval_shape` of the state's construction, with
 shardings where they matter), and first compares the saved config with the current one:
 a field that differs, and is not in `allow_diff`, raises `ValueError` naming the field,
@@ -117,6 +122,20 @@ def _atomic_write_text(dest: pathlib.Path, text: str) -> None:
 
 def _is_key(x: Any) -> bool:
     return hasattr(x, "dtype") and jax.dtypes.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def _default_device(abstract_state: Any) -> Any:
+    """Leaves without a sharding get this process's first device. Left unset, orbax would use
+    the sharding saved in the checkpoint, which fails ("topology mismatch") for a state saved
+    on other devices (e.g. trained on 8 GPUs, loaded on one)."""
+    device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+
+    def fill(leaf):
+        if isinstance(leaf, jax.ShapeDtypeStruct) and leaf.sharding is None:
+            return jax.ShapeDtypeStruct(leaf.shape, leaf.dtype, sharding=device)
+        return leaf
+
+    return jax.tree.map(fill, abstract_state)
 
 
 class CheckpointManager:
@@ -258,7 +277,8 @@ class CheckpointManager:
                 f"step: orbax refused to save step {step} in {self.directory} "
                 f"(existing steps {self.all_steps()})"
             )
-        _atomic_write_text(self.directory / CONFIG_FILE, json.dumps(cfg, indent=2) + "\n")
+        if jax.process_index() == 0:  # orbax writes the step itself from every process
+            _atomic_write_text(self.directory / CONFIG_FILE, json.dumps(cfg, indent=2) + "\n")
         return self.directory / str(step)
 
     def check_config(
@@ -321,6 +341,7 @@ class CheckpointManager:
         if config is not None:
             self.check_config(config, step, allow_diff)
         self._check_leaves(abstract_state, step)
+        abstract_state = _default_device(abstract_state)
         try:
             out = self._mngr.restore(
                 step, args=ocp.args.Composite(state=ocp.args.StandardRestore(abstract_state))

@@ -11,7 +11,8 @@
    horizon 1): tokens i32 [B, 2, N] and the action f32 [B, A] between them.
 
 Batches are a pure function of (seed, step), as in `wmplan.train.world_model`, so a resumed
-run sees exactly the batches an uninterrupted one would.
+run sees exactly the batches an uninterrupted one would; sharding (`mesh=`, `fsdp=`) and
+several processes work as there.
 
 `evaluate_idm(run_dir, data)` predicts the action of every frame pair of a held-out dataset
 and reports the paper's metrics: the mean L1 error and R^2 = 1 - SS_res / SS_tot per action
@@ -36,7 +37,9 @@ from wmplan.data.tokens import TOKENS_KEY, encode_dataset
 from wmplan.policies.idm import PRESETS, InverseDynamics, preset
 from wmplan.train.loop import fit
 from wmplan.train.runs import StepBatches, check_positive_ints, optim_config, restore_params
+from wmplan.train.sharding import is_primary, process_slice
 from wmplan.train.tokenizer import load_tokenizer
+from wmplan.train.world_model import encode_tokens
 
 
 @dataclasses.dataclass(frozen=True)
@@ -115,6 +118,8 @@ def train_idm(
     tokens_dir: str | None = None,
     progress: bool = True,
     stop_at: int | None = None,
+    mesh: jax.sharding.Mesh | None = None,
+    fsdp: bool = False,
 ):
     """Trains an IDM on the frame pairs of `data`'s tokens; resumes from `out` if present.
 
@@ -127,11 +132,14 @@ def train_idm(
       progress: show tqdm bars.
       stop_at: pause after that many steps (a checkpoint is written); a later call without it
         continues exactly.
+      mesh, fsdp: train data parallel (FSDP) over the mesh's devices (`fit`); `batch_size`
+        is then the global batch. Not part of the saved config.
 
     Returns:
       `(idm, params, history)`.
     """
     run.validate()
+    progress = progress and is_primary()
     tok, tok_params = load_tokenizer(tokenizer_run)
     source = Dataset(data)
     low = [float(v) for v in source.metadata["action_low"]]
@@ -147,7 +155,7 @@ def train_idm(
         "action_high": high if bounded else None,
     }
     idm = InverseDynamics(_idm_config(spec))
-    tokens = encode_dataset(source, tokenizer_run, tokens_dir, tokenizer=(tok, tok_params))
+    tokens = encode_tokens(source, tokenizer_run, tokens_dir, (tok, tok_params), progress)
     loader = WindowLoader(
         tokens,
         context=1,
@@ -170,7 +178,7 @@ def train_idm(
     state, history = fit(
         init_fn=idm.init,
         loss_fn=idm.loss,
-        batches=StepBatches(loader, to_batch),
+        batches=StepBatches(loader, lambda window: process_slice(to_batch(window))),
         optim=optim_config(run),
         steps=run.steps if stop_at is None else min(stop_at, run.steps),
         out=out,
@@ -180,6 +188,8 @@ def train_idm(
         ckpt_every=run.ckpt_every,
         progress=progress,
         allow_config_diff=("run.log_every",),
+        mesh=mesh,
+        fsdp=fsdp,
     )
     params = state.ema_params if state.ema_params is not None else state.params
     return idm, params, history

@@ -8,6 +8,9 @@ written as JSON's non-standard `NaN`/`Infinity` tokens, which Python's `json` an
 
 TensorBoard goes through `tensorboardX` if it is installed (no TensorFlow needed); its
 `purge_step` hides the events a resumed run redoes.
+
+On several hosts only process 0 writes (`fit` opens the others' logs with `write=False`: they
+read the earlier records but keep new ones in memory only).
 """
 
 from __future__ import annotations
@@ -53,10 +56,13 @@ class MetricsLog:
         path: the JSONL file (its directory must exist).
         resume_step: keep only the existing records with `step <= resume_step` (0 for a fresh
             run: an existing file is emptied).
+        write: False: never touch the file (a non-primary process of a multi-host run): the
+            kept records are read, new ones only kept in `records`.
     """
 
-    def __init__(self, path: str | os.PathLike, *, resume_step: int):
+    def __init__(self, path: str | os.PathLike, *, resume_step: int, write: bool = True):
         self.path = pathlib.Path(path)
+        self.writes = bool(write)
         kept = [r for r in read_metrics(self.path) if r["step"] <= resume_step]
         kept.sort(key=lambda r: r["step"])
         unique: list[dict[str, Any]] = []
@@ -66,6 +72,9 @@ class MetricsLog:
             else:
                 unique.append(rec)
         self.records = unique
+        self._file = None
+        if not self.writes:
+            return
         tmp = self.path.with_name(f".{self.path.name}.tmp-{os.getpid()}")
         with open(tmp, "w") as f:
             for rec in unique:
@@ -93,13 +102,15 @@ class MetricsLog:
         if not isinstance(step, int) or (self.last_step is not None and step <= self.last_step):
             raise ValueError(f"record: step must be an int > {self.last_step}, got {step!r}")
         rec = dict(record)
-        self._file.write(json.dumps(rec) + "\n")
-        self._file.flush()
+        if self._file is not None:
+            self._file.write(json.dumps(rec) + "\n")
+            self._file.flush()
         self.records.append(rec)
 
     def close(self) -> None:
         """Closes the file."""
-        self._file.close()
+        if self._file is not None:
+            self._file.close()
 
 
 def tensorboard_writer(logdir: str | os.PathLike, *, resume_step: int = 0) -> Any | None:

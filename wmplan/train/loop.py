@@ -20,6 +20,12 @@ the state (replicated or FSDP `NamedSharding`s), each batch is split over the me
 and both go to `jax.jit(..., in_shardings=..., out_shardings=...)` and to the abstract tree that
 checkpoints restore into (so a run resumes on another device count). `train_step` itself does
 not change. Without a mesh everything stays on the first local device, as before.
+
+Several processes (one per host, after `sharding.initialize_distributed`): every process calls
+`fit` with the same arguments, its own slice of each batch (`sharding.process_slice`) and a
+mesh over every process's devices (`make_mesh()`); checkpoints are saved and restored by all
+of them together, while `config.json`, `metrics.jsonl`, TensorBoard and the progress bar are
+process 0's alone (the others keep their records in memory and return the same history).
 """
 
 from __future__ import annotations
@@ -42,7 +48,7 @@ from tqdm.auto import tqdm
 from wmplan.train.checkpoint import CheckpointManager, _atomic_write_text, normalize_config
 from wmplan.train.logging import MetricsLog, tensorboard_writer
 from wmplan.train.optim import OptimConfig, make_optimizer, make_schedule
-from wmplan.train.sharding import jit_sharded_step, shard_batch, state_sharding
+from wmplan.train.sharding import is_primary, jit_sharded_step, shard_batch, state_sharding
 from wmplan.train.state import TrainState
 
 __all__ = ["fit", "train_step"]
@@ -208,6 +214,7 @@ def fit(
         mesh: a 1-D mesh (`wmplan.train.sharding.make_mesh`) to train data-parallel over its
             devices: each batch (this process's slice, on several hosts) is split over its
             axis, so its size must be a multiple of the (local) device count. None: one device.
+            Required, and spanning every process, when there is more than one process.
         fsdp: with `mesh`, also split large parameters (and their optimizer state) over the
             devices (`sharding.param_sharding(fsdp=True)`).
 
@@ -217,7 +224,8 @@ def fit(
 
     Raises:
         ValueError: a bad argument (named), a config that differs from the checkpoint's, a
-            checkpoint ahead of `steps`, or a batch unlike the first.
+            checkpoint ahead of `steps`, a batch unlike the first, or several processes
+            without a mesh over all of them.
     """
     for name, fn in (("init_fn", init_fn), ("loss_fn", loss_fn)):
         if not callable(fn):
@@ -246,6 +254,8 @@ def fit(
         raise ValueError(f"mesh: expected a jax.sharding.Mesh or None, got {type(mesh).__name__}")
     if not isinstance(fsdp, bool) or (fsdp and mesh is None):
         raise ValueError(f"fsdp: expected a bool, and True only with a mesh, got {fsdp!r}")
+    _check_processes(mesh)
+    primary = is_primary()
     get_batch = _batch_source(batches)
     run_config = {**user_config, "fit": {"seed": seed, "optim": dataclasses.asdict(optim)}}
 
@@ -258,16 +268,7 @@ def fit(
     def init_state(k_init: jax.Array, k_state: jax.Array) -> TrainState:
         return TrainState.create(init_fn(k_init), tx, k_state, ema=optim.ema_decay is not None)
 
-    # Shapes first, then a sharding per leaf (the first device, or the mesh rule).
-    abstract = jax.eval_shape(init_state, init_key, state_key)
-    if mesh is None:
-        device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
-        state_shardings = jax.tree.map(lambda _: device, abstract)
-    else:
-        state_shardings = state_sharding(abstract, mesh, fsdp=fsdp)
-    abstract = jax.tree.map(
-        lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract, state_shardings
-    )
+    abstract, state_shardings = _abstract_state(init_state, (init_key, state_key), mesh, fsdp)
 
     ckpt = CheckpointManager(out / "checkpoints", max_to_keep=max_to_keep)
     try:
@@ -285,12 +286,13 @@ def fit(
         else:
             start = 0
             state = jax.jit(init_state, out_shardings=state_shardings)(init_key, state_key)
-        _atomic_write_text(out / "config.json", json.dumps(run_config, indent=2) + "\n")
-        log = MetricsLog(out / "metrics.jsonl", resume_step=start)
+        if primary:
+            _atomic_write_text(out / "config.json", json.dumps(run_config, indent=2) + "\n")
+        log = MetricsLog(out / "metrics.jsonl", resume_step=start, write=primary)
         if start == steps:
             log.close()
             return state, log.records
-        tb = tensorboard_writer(out / "tb", resume_step=start) if tensorboard else None
+        tb = tensorboard_writer(out / "tb", resume_step=start) if tensorboard and primary else None
         try:
             state = _run(
                 state=state,
@@ -307,7 +309,7 @@ def fit(
                 ckpt_every=ckpt_every,
                 eval_fn=eval_fn,
                 eval_every=eval_every,
-                progress=progress,
+                progress=progress and primary,
                 ckpt=ckpt,
                 run_config=run_config,
                 log=log,
@@ -321,6 +323,61 @@ def fit(
         return state, log.records
     finally:
         ckpt.close()
+
+
+def _check_processes(mesh: jax.sharding.Mesh | None) -> None:
+    """With several processes, `fit` needs a mesh over the devices of every one of them."""
+    count = jax.process_count()
+    if count == 1:
+        return
+    if mesh is None:
+        raise ValueError(
+            f"mesh: required with {count} processes (pass sharding.make_mesh(), which spans "
+            "every host's devices); without it every process would train its own copy"
+        )
+    spanned = {d.process_index for d in mesh.devices.flat}
+    if len(spanned) != count:
+        raise ValueError(
+            f"mesh: spans the devices of processes {sorted(spanned)} of {count}; with several "
+            "processes the mesh must include devices of every process (sharding.make_mesh())"
+        )
+
+
+def _abstract_state(init_state, keys, mesh, fsdp):
+    """`(abstract, shardings)`: the state's shapes (`eval_shape`, with shardings attached) and
+    its sharding tree (the first local device, or the mesh rule). Shapes first, never run."""
+    abstract = jax.eval_shape(init_state, *keys)
+    if mesh is None:
+        device = jax.sharding.SingleDeviceSharding(jax.local_devices()[0])
+        state_shardings = jax.tree.map(lambda _: device, abstract)
+    else:
+        state_shardings = state_sharding(abstract, mesh, fsdp=fsdp)
+    abstract = jax.tree.map(
+        lambda a, s: jax.ShapeDtypeStruct(a.shape, a.dtype, sharding=s), abstract, state_shardings
+    )
+    return abstract, state_shardings
+
+
+def _compile_step(step_fn, abstract, state_shardings, first_batch, mesh):
+    """The update program of `fit`: `(compiled, put, batch)`.
+
+    `put(host batch) -> device batch` (identity without a mesh: the call transfers it;
+    `shard_batch` with one), `compiled(state, batch) -> (state, metrics)` AOT-compiled for
+    `abstract` and `batch = put(first_batch)`, the state donated. `benchmarks/sharding.py`
+    times exactly this program with and without a mesh.
+    """
+    if mesh is None:
+        put = lambda b: b  # noqa: E731
+        jitted = jax.jit(step_fn, donate_argnums=0, out_shardings=(state_shardings, None))
+    else:
+        put = functools.partial(shard_batch, mesh=mesh)
+    batch = put(first_batch)
+    if mesh is not None:
+        batch_shardings = jax.tree.map(lambda x: x.sharding, batch)
+        jitted = jit_sharded_step(step_fn, mesh, state_shardings, batch_shardings)
+    # AOT: compiled once for these shapes; a batch of other shapes raises instead of
+    # recompiling silently.
+    return jitted.lower(abstract, batch).compile(), put, batch
 
 
 def _run(
@@ -348,21 +405,11 @@ def _run(
 ) -> TrainState:
     """The host loop of `fit` from `start` to `steps` (arguments as there)."""
     step_fn = functools.partial(train_step, tx=tx, loss_fn=loss_fn, ema_decay=ema_decay)
-    if mesh is None:
-        put = lambda b: b  # noqa: E731
-        jitted = jax.jit(step_fn, donate_argnums=0, out_shardings=(state_shardings, None))
-    else:
-        put = functools.partial(shard_batch, mesh=mesh)
-    batch = put(get_batch(start))
-    if mesh is not None:
-        batch_shardings = jax.tree.map(lambda x: x.sharding, batch)
-        jitted = jit_sharded_step(step_fn, mesh, state_shardings, batch_shardings)
-    examples = _examples(batch)
+    first = get_batch(start)
     t = time.perf_counter()
-    # AOT: compiled once for these shapes; a batch of other shapes raises instead of
-    # recompiling silently.
-    compiled = jitted.lower(abstract, batch).compile()
+    compiled, put, batch = _compile_step(step_fn, abstract, state_shardings, first, mesh)
     compile_time = time.perf_counter() - t
+    examples = _examples(batch)
     reserved_checked = False
 
     bar = tqdm(total=steps, initial=start, disable=not progress, desc="train", dynamic_ncols=True)

@@ -16,8 +16,16 @@ shards is one boundary module"). `fit(..., mesh=make_mesh())` uses it; see docs/
   Adam's count) and PRNG keys are replicated.
 
 Multi-host start: `initialize_distributed()` wraps `jax.distributed.initialize`, reading
-`JAX_COORDINATOR_ADDRESS`, `JAX_NUM_PROCESSES` and `JAX_PROCESS_ID`; it does nothing for one
-process. `data_shard()` gives the `WindowLoader(shard_index=, shard_count=)` of this process.
+`JAX_COORDINATOR_ADDRESS`, `JAX_NUM_PROCESSES` and `JAX_PROCESS_ID` (or, with
+`auto_detect=True`, letting JAX detect SLURM / Open MPI / TPU pods); it does nothing for one
+process. Every process then feeds its own rows of each global batch: `process_slice` (a
+contiguous block per process, which `shard_batch` reassembles with
+`jax.make_array_from_process_local_data`), or `data_shard()` for a `WindowLoader` that reads
+only this host's files. `is_primary()` marks the process that logs (metrics, bars, prints).
+
+Batched rollouts (collection, closed-loop evaluation) shard with `map_batch`: a `shard_map`
+over the data axis in which every device runs its share of the episodes, with no
+communication until the results are gathered.
 """
 
 from __future__ import annotations
@@ -32,12 +40,19 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 __all__ = [
+    "barrier",
     "batch_sharding",
+    "check_batch_divisible",
     "data_shard",
     "initialize_distributed",
+    "is_primary",
     "jit_sharded_step",
+    "local_mesh",
     "make_mesh",
+    "map_batch",
     "param_sharding",
+    "process_rows",
+    "process_slice",
     "replicated",
     "shard_batch",
     "shard_state",
@@ -84,6 +99,15 @@ def make_mesh(
     if not isinstance(axis, str) or not axis:
         raise ValueError(f"axis: expected a non-empty str, got {axis!r}")
     return Mesh(np.asarray(devs[:num_devices]), (axis,))
+
+
+def local_mesh(num_devices: int | None = None, axis: str = "data") -> Mesh:
+    """`make_mesh` over this process's devices only (`jax.local_devices()`).
+
+    For work that every process does on its own (data collection on several hosts: each
+    process writes its own dataset shards), where `make_mesh()` would span every host.
+    """
+    return make_mesh(num_devices, axis, devices=jax.local_devices())
 
 
 def _axis(mesh: Mesh) -> str:
@@ -257,46 +281,179 @@ def initialize_distributed(
     coordinator: str | None = None,
     num_processes: int | None = None,
     process_id: int | None = None,
+    *,
+    local_device_ids: Sequence[int] | None = None,
+    auto_detect: bool = False,
 ) -> tuple[int, int]:
     """Joins the JAX distributed runtime when there is more than one process; else a no-op.
 
     Call it at the start of every process, before anything touches the devices. Arguments
     left `None` come from `$JAX_COORDINATOR_ADDRESS` (`host:port` of process 0),
-    `$JAX_NUM_PROCESSES` and `$JAX_PROCESS_ID`. With one process (or none of them set) nothing
-    is initialised; call `jax.distributed.initialize()` yourself to use JAX's own cluster
-    auto-detection (SLURM, Open MPI, TPU pods).
+    `$JAX_NUM_PROCESSES` and `$JAX_PROCESS_ID`. With more than one process all three are
+    needed, unless `auto_detect`: then `jax.distributed.initialize` fills in what is missing
+    from the cluster environment (SLURM, Open MPI, TPU pods). Without either (one process, or
+    nothing set and no `auto_detect`) nothing is initialised. If the runtime is already up
+    (initialised by the caller), this returns its process id and count.
 
     Args:
         coordinator: the coordinator's `host:port`.
         num_processes: the number of processes (one per host, normally).
         process_id: this process's index in `0..num_processes-1`.
+        local_device_ids: the local devices this process uses (default: JAX's choice, i.e.
+            `$JAX_LOCAL_DEVICE_IDS`, else all of them; under SLURM / Open MPI on GPUs JAX
+            gives each process one GPU, its local rank's, unless this is set).
+        auto_detect: let JAX detect the cluster when the explicit values are incomplete.
 
     Returns:
-        `(process_id, num_processes)` of this process, e.g. for
-        `WindowLoader(shard_index=..., shard_count=...)`; `(0, 1)` without initialisation.
+        `(process_id, num_processes)` of this process; `(0, 1)` without initialisation.
 
     Raises:
-        ValueError: more than one process without a coordinator or process id, or a process
-            id out of range.
+        ValueError: more than one process without a coordinator or process id (and no
+            `auto_detect`), a process id out of range, or a cluster JAX cannot detect.
     """
+    if jax.distributed.is_initialized():
+        return jax.process_index(), jax.process_count()
     num = _env_int("num_processes", num_processes, _ENV_NUM_PROCESSES)
     pid = _env_int("process_id", process_id, _ENV_PROCESS_ID)
     coord = coordinator if coordinator is not None else os.environ.get(_ENV_COORDINATOR) or None
-    if num is None or num == 1:
+    ids = None if local_device_ids is None else [int(i) for i in local_device_ids]
+    if num is not None and num < 1:
+        raise ValueError(f"num_processes: expected an int >= 1, got {num}")
+    if num == 1 or (num is None and not auto_detect):
         if pid not in (None, 0):
             raise ValueError(f"process_id: {pid} with a single process (expected 0)")
         return 0, 1
-    if num < 1:
-        raise ValueError(f"num_processes: expected an int >= 1, got {num}")
-    if coord is None:
-        raise ValueError(f"coordinator: required for {num} processes (or set ${_ENV_COORDINATOR})")
-    if pid is None:
-        raise ValueError(f"process_id: required for {num} processes (or set ${_ENV_PROCESS_ID})")
-    if not 0 <= pid < num:
+    if pid is not None and num is not None and not 0 <= pid < num:
         raise ValueError(f"process_id: expected 0..{num - 1}, got {pid}")
-    if not jax.distributed.is_initialized():
-        jax.distributed.initialize(coordinator_address=coord, num_processes=num, process_id=pid)
+    if not auto_detect:
+        if coord is None:
+            raise ValueError(
+                f"coordinator: required for {num} processes (or set ${_ENV_COORDINATOR}, or "
+                "auto-detect a SLURM / Open MPI cluster)"
+            )
+        if pid is None:
+            raise ValueError(
+                f"process_id: required for {num} processes (or set ${_ENV_PROCESS_ID})"
+            )
+    try:
+        jax.distributed.initialize(
+            coordinator_address=coord,
+            num_processes=num,
+            process_id=pid,
+            local_device_ids=ids,
+        )
+    except ValueError as e:
+        raise ValueError(
+            f"distributed: JAX could not start the distributed runtime ({e}); pass the "
+            "coordinator, process count and id explicitly"
+        ) from e
     return jax.process_index(), jax.process_count()
+
+
+def is_primary() -> bool:
+    """Whether this is process 0, the one that writes logs, configs and progress bars."""
+    return jax.process_index() == 0
+
+
+def barrier(name: str) -> None:
+    """Waits until every process gets here (no-op with one process)."""
+    if jax.process_count() > 1:
+        from jax.experimental import multihost_utils
+
+        multihost_utils.sync_global_devices(name)
+
+
+def process_rows(
+    batch_size: int, process_index: int | None = None, process_count: int | None = None
+) -> slice:
+    """The rows of a global batch that one process feeds: the contiguous block
+    `[p * b, (p + 1) * b)` with `b = batch_size // process_count`.
+
+    Contiguous blocks in process order are what `shard_batch` (through
+    `jax.make_array_from_process_local_data`) reassembles into the global batch on a mesh
+    whose devices are ordered by process (`make_mesh`'s default, `jax.devices()`), so the
+    global batch equals the one a single process would have built.
+
+    Args:
+        batch_size: rows of the global batch.
+        process_index, process_count: default this process's (`jax.process_index()`,
+            `jax.process_count()`); pass them to simulate other processes.
+
+    Raises:
+        ValueError: `batch_size` not divisible by `process_count`, or a bad index.
+    """
+    p = jax.process_index() if process_index is None else process_index
+    n = jax.process_count() if process_count is None else process_count
+    for name, value, lo in (("batch_size", batch_size, 1), ("process_count", n, 1)):
+        if not isinstance(value, int | np.integer) or isinstance(value, bool) or value < lo:
+            raise ValueError(f"{name}: expected an int >= {lo}, got {value!r}")
+    if not isinstance(p, int | np.integer) or isinstance(p, bool) or not 0 <= p < n:
+        raise ValueError(f"process_index: expected an int in 0..{n - 1}, got {p!r}")
+    if batch_size % n:
+        raise ValueError(
+            f"batch_size: the global batch of {batch_size} is not divisible by the {n} processes"
+        )
+    b = batch_size // n
+    return slice(int(p) * b, (int(p) + 1) * b)
+
+
+def process_slice(
+    batch: Any, process_index: int | None = None, process_count: int | None = None
+) -> Any:
+    """This process's rows (`process_rows`) of every leaf of a global host batch.
+
+    Args:
+        batch: a pytree of arrays with a common leading dimension (the global batch).
+        process_index, process_count: as in `process_rows`.
+
+    Returns:
+        The same pytree, each leaf cut to this process's rows; with one process, `batch`.
+    """
+    n = jax.process_count() if process_count is None else process_count
+    leaves = jax.tree.leaves(batch)
+    if n == 1 or not leaves:
+        return batch
+    sizes = {int(np.shape(x)[0]) for x in leaves}
+    if len(sizes) != 1:
+        raise ValueError(f"batch: leaves have different leading dimensions {sorted(sizes)}")
+    rows = process_rows(sizes.pop(), process_index, n)
+    return jax.tree.map(lambda x: x[rows], batch)
+
+
+def check_batch_divisible(name: str, size: int, mesh: Mesh) -> None:
+    """ValueError naming `name` when `size` (episodes, batch) does not split over the mesh."""
+    n = mesh.size
+    if size % n:
+        raise ValueError(
+            f"{name}: {size} is not divisible by the {n} devices of the mesh's {_axis(mesh)!r} axis"
+        )
+
+
+def map_batch(fn: Callable, mesh: Mesh, in_specs: Any = None, out_specs: Any = None) -> Callable:
+    """`fn` run by every device on its block of the batch axis (`jax.shard_map`).
+
+    Every device sees the leading axis of its inputs cut to its `1 / mesh.size` share and
+    returns its share of the outputs; nothing is communicated (e.g. a vmapped rollout over
+    episodes: each device runs its episodes' scan). Call it under `jax.jit`. Inside `fn`,
+    `jax.lax.axis_index(axis)` is this device's block index.
+
+    Args:
+        fn: the function of per-device blocks.
+        mesh: a 1-D mesh.
+        in_specs, out_specs: `PartitionSpec` trees, prefixes of the tuple of arguments / of
+            the outputs (one `PartitionSpec` applies to all); default every argument / output
+            split along its leading axis.
+
+    Returns:
+        The mapped function (global arrays in and out).
+    """
+    axis = _axis(mesh)
+    split = PartitionSpec(axis)
+    in_specs = split if in_specs is None else in_specs
+    out_specs = split if out_specs is None else out_specs
+    # check_vma off: MJX and the planners use primitives the replication checker does not know
+    # about, and fn is per-device by construction.
+    return jax.shard_map(fn, mesh=mesh, in_specs=in_specs, out_specs=out_specs, check_vma=False)
 
 
 def data_shard() -> dict[str, int]:

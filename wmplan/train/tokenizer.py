@@ -12,6 +12,10 @@ exactly the batches an uninterrupted one would. For the compact tokenizer the ta
 of every frame are computed once, up front, with the frozen target tokenizer, so training
 runs the target encoder never and only `params["compact"]` is optimised.
 
+Sharded (`mesh=`, `fsdp=`; docs/scaling.md): `batch_size` is the global batch; on several
+processes each draws the same global indices and keeps its own block of them
+(`sharding.process_slice`), so the global batch is the one-process batch.
+
 A run directory holds `config.json` (`{"tokenizer": {kind, preset, overrides}, "data": ...,
 "fit": ...}`), `checkpoints/`, `metrics.jsonl`; `load_tokenizer(run)` rebuilds the tokenizer
 and restores its parameters (for a compact run, the target run's parameters too).
@@ -34,6 +38,7 @@ from wmplan.tokenizers import registry as tok_registry
 from wmplan.train.checkpoint import CheckpointManager
 from wmplan.train.loop import fit
 from wmplan.train.runs import check_positive_ints, optim_config, restore_params
+from wmplan.train.sharding import is_primary, process_slice
 
 
 def load_frames(path: str | pathlib.Path, *, key: str = "image", max_frames: int | None = None):
@@ -146,17 +151,27 @@ def _reached(out: str | pathlib.Path, steps: int) -> bool:
 
 
 def train_tokenizer(
-    data: str, out: str, run: TokenizerRun, *, progress: bool = True, stop_at: int | None = None
+    data: str,
+    out: str,
+    run: TokenizerRun,
+    *,
+    progress: bool = True,
+    stop_at: int | None = None,
+    mesh: jax.sharding.Mesh | None = None,
+    fsdp: bool = False,
 ):
     """Trains a tokenizer on the frames of dataset `data`; resumes from `out` if present.
 
     `stop_at` pauses the run after that many steps (a checkpoint is written there); calling
-    again without it continues exactly as if never paused.
+    again without it continues exactly as if never paused. `mesh` / `fsdp` go to `fit`
+    (data parallel / FSDP over the mesh's devices; not part of the saved config, so a run
+    may resume on another device count); `run.batch_size` is then the global batch.
 
     Returns:
       `(tokenizer, params, history)` with `params` as `load_tokenizer` returns them.
     """
     run.validate()
+    progress = progress and is_primary()
     tok = tok_registry.make_tokenizer(run.kind, run.preset, **dict(run.overrides))
     frames = load_frames(data)
     if frames.shape[1:] != (tok.image_size, tok.image_size, 3):
@@ -211,6 +226,7 @@ def train_tokenizer(
 
     def batches(step: int) -> dict[str, np.ndarray]:
         idx = np.random.default_rng((run.seed, step)).integers(0, len(frames), run.batch_size)
+        idx = process_slice(idx)  # this process's rows of the global batch
         batch = {"image": frames[idx]}
         if targets is not None:
             batch["target_tokens"] = targets[idx]
@@ -229,6 +245,8 @@ def train_tokenizer(
         ckpt_every=run.ckpt_every,
         progress=progress,
         allow_config_diff=("run.log_every",),
+        mesh=mesh,
+        fsdp=fsdp,
     )
     tok_loaded, params = load_tokenizer(out)
     return tok_loaded, params, history

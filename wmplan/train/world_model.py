@@ -14,6 +14,11 @@
 
 Batches are a pure function of (seed, step): step s is batch `s mod E` of epoch `s // E`
 (E batches per epoch), so a resumed run sees exactly the batches an uninterrupted one would.
+
+Sharded (`mesh=`, `fsdp=`; docs/scaling.md): `batch_size` is the global batch. On several
+processes every one builds the same global batch from the whole token dataset and keeps its
+own block of rows (`sharding.process_slice`), so the run trains on exactly the batches of a
+one-process run; process 0 encodes the tokens, the others wait and then read its cache.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ import json
 import pathlib
 from typing import Any
 
+import jax
 import numpy as np
 
 from wmplan.data.format import Dataset
@@ -30,6 +36,7 @@ from wmplan.data.loader import WindowLoader
 from wmplan.data.tokens import TOKENS_KEY, encode_dataset
 from wmplan.train.loop import fit
 from wmplan.train.runs import StepBatches, check_positive_ints, optim_config, restore_params
+from wmplan.train.sharding import barrier, is_primary, process_slice
 from wmplan.train.tokenizer import load_tokenizer
 from wmplan.world_models import registry as wm_registry
 
@@ -93,8 +100,22 @@ def to_batch(wm: Any, window: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 
 
 def _batches(loader: WindowLoader, wm: Any) -> StepBatches:
-    """Step-indexed model batches of `wm` over `loader` (exact resume)."""
-    return StepBatches(loader, lambda window: to_batch(wm, window))
+    """Step-indexed model batches of `wm` over `loader` (exact resume); on several processes
+    this process's rows of each (global) batch."""
+    return StepBatches(loader, lambda window: process_slice(to_batch(wm, window)))
+
+
+def encode_tokens(source: Dataset, tokenizer_run: str, tokens_dir, tokenizer, progress: bool):
+    """`encode_dataset` run by process 0 first; the others wait for it, then find the cache
+    complete and only open it (no two processes write the same shard)."""
+
+    def encode(show: bool) -> Dataset:
+        return encode_dataset(source, tokenizer_run, tokens_dir, tokenizer=tokenizer, progress=show)
+
+    primary = is_primary()
+    tokens = encode(progress) if primary else None
+    barrier("wmplan.encode_tokens")
+    return tokens if primary else encode(False)
 
 
 def make_from_config(config: dict[str, Any], tokenizer: Any, action_dim: int):
@@ -131,6 +152,8 @@ def train_world_model(
     tokens_dir: str | None = None,
     progress: bool = True,
     stop_at: int | None = None,
+    mesh: jax.sharding.Mesh | None = None,
+    fsdp: bool = False,
 ):
     """Trains a world model on the tokens of `data`; resumes from `out` if present.
 
@@ -143,18 +166,20 @@ def train_world_model(
       progress: show tqdm bars.
       stop_at: pause after that many steps (a checkpoint is written); a later call without it
         continues exactly.
+      mesh, fsdp: train data parallel (FSDP) over the mesh's devices (`fit`); `batch_size`
+        is then the global batch. Not part of the saved config.
 
     Returns:
-      `(world_model, params, history)`.
+      `(world_model, params, history)` (on several processes with FSDP, `params` are global
+      arrays split over the hosts).
     """
     run.validate()
+    progress = progress and is_primary()
     tok, tok_params = load_tokenizer(tokenizer_run)
     source = Dataset(data)
     action_dim = len(source.metadata["action_low"])
     wm = wm_registry.for_tokenizer(run.kind, run.preset, tok, action_dim, **dict(run.overrides))
-    tokens = encode_dataset(
-        source, tokenizer_run, tokens_dir, tokenizer=(tok, tok_params), progress=progress
-    )
+    tokens = encode_tokens(source, tokenizer_run, tokens_dir, (tok, tok_params), progress)
     loader = WindowLoader(
         tokens,
         context=wm.context,
@@ -196,6 +221,8 @@ def train_world_model(
         ckpt_every=run.ckpt_every,
         progress=progress,
         allow_config_diff=("run.log_every",),
+        mesh=mesh,
+        fsdp=fsdp,
     )
     # What `load_world_model(out)` would restore, without reading the tokenizer and the
     # checkpoint back from disk.

@@ -1,0 +1,185 @@
+"""What the sharded training code path costs on one device (docs/scaling.md).
+
+`fit(mesh=None)` and `fit(mesh=make_mesh(1))` compile the same update, but through different
+code: a `SingleDeviceSharding` jit that takes the host batch as it is, against
+`NamedSharding`s on a mesh, a `shard_batch` put of every batch and (FSDP) the sharding rule
+applied to every leaf. This times exactly the program `fit` runs (`loop._compile_step`: the
+AOT-compiled `train_step` with the train state donated, plus the batch put) for each variant:
+
+* `unsharded`: `mesh=None`;
+* `dp`: a 1-device mesh, parameters replicated;
+* `fsdp`: a 1-device mesh, `fsdp=True` (on one device every split is trivial).
+
+Each repeat is one update under `block_until_ready`, the variants interleaved so that clock
+and thermal drift hit them alike; medians (and spread) over `--repeats` after a compile and
+`--warmup` updates, compile time reported separately. The overhead is
+`100 * (median_variant / median_unsharded - 1)`; the issue's goal is <= 5 %. Models: the nav
+world model at `--preset` with 16 compact tokens (vocabulary 64,000) on token batches, and
+(with `--models wm tok`) the target tokenizer at `--preset` on u8 images, both at the
+trainers' default batch of 64 and their AdamW + schedule; random data.
+
+    python -m benchmarks.sharding --preset small --out benchmarks/results/sharding_h100.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import functools
+import statistics
+import time
+
+from wmplan import runtime
+
+runtime.configure()
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+from benchmarks.common import report_header, write_report  # noqa: E402
+from wmplan.tokenizers import registry as tok_registry  # noqa: E402
+from wmplan.train import loop  # noqa: E402
+from wmplan.train.optim import make_optimizer  # noqa: E402
+from wmplan.train.runs import optim_config  # noqa: E402
+from wmplan.train.sharding import make_mesh  # noqa: E402
+from wmplan.train.state import TrainState  # noqa: E402
+from wmplan.train.tokenizer import TokenizerRun  # noqa: E402
+from wmplan.train.world_model import WorldModelRun  # noqa: E402
+from wmplan.world_models import registry as wm_registry  # noqa: E402
+
+VARIANTS = {"unsharded": (False, False), "dp": (True, False), "fsdp": (True, True)}
+COMPACT = {"num_tokens": 16, "vocab_size": 64000, "levels": (8, 8, 8, 5, 5, 5)}
+
+
+def _model(name: str, preset: str, batch: int, rng: np.random.Generator, overrides: dict):
+    """(init_fn, loss_fn, optim, host batch of numpy arrays) as the trainers build them."""
+    if name == "wm":
+        wm = wm_registry.make_world_model("nav", preset, **{**COMPACT, **overrides})
+        cfg = wm.config
+        data = {
+            "history": rng.integers(0, wm.vocab_size, (batch, cfg.context, cfg.num_tokens)),
+            "action": rng.uniform(-0.3, 0.3, (batch, cfg.action_dim)).astype(np.float32),
+            "next": rng.integers(0, wm.vocab_size, (batch, cfg.num_tokens)),
+        }
+        data = {k: v.astype(np.int32) if v.dtype == np.int64 else v for k, v in data.items()}
+        run = WorldModelRun(kind="nav", preset=preset, batch_size=batch)
+        return wm.init, wm.loss, optim_config(run), data
+    tok = tok_registry.make_tokenizer("target", preset)
+    size = tok.image_size
+    data = {"image": rng.integers(0, 256, (batch, size, size, 3), dtype=np.uint8)}
+    sample = np.zeros((1, size, size, 3), np.uint8)
+    run = TokenizerRun(kind="target", preset=preset, batch_size=batch)
+    return (lambda k: tok.init(k, sample)), tok.loss, optim_config(run), data
+
+
+def _programs(init_fn, loss_fn, optim, data) -> dict:
+    """fit's own state construction and compiled update for every variant.
+
+    The state is initialised once (`jit(init)`, as `fit` does without a mesh) and copied
+    into each variant's shardings (a copy program compiles in a fraction of the init's time).
+    """
+    tx = make_optimizer(optim)
+    keys = jax.random.split(jax.random.key(0))
+
+    def init_state(k_init, k_state):
+        return TrainState.create(init_fn(k_init), tx, k_state, ema=optim.ema_decay is not None)
+
+    decay = optim.ema_decay if optim.ema_decay is not None else 0.0
+    step_fn = functools.partial(loop.train_step, tx=tx, loss_fn=loss_fn, ema_decay=decay)
+    state0, out = None, {}
+    for variant, (sharded, fsdp) in VARIANTS.items():
+        mesh = make_mesh(1) if sharded else None
+        abstract, shardings = loop._abstract_state(init_state, keys, mesh, fsdp)
+        if state0 is None:
+            state0 = state = jax.jit(init_state, out_shardings=shardings)(*keys)
+        else:  # fresh buffers: each variant donates its own
+            state = jax.jit(lambda s: jax.tree.map(jnp.copy, s), out_shardings=shardings)(state0)
+        t0 = time.perf_counter()
+        compiled, put, _ = loop._compile_step(step_fn, abstract, shardings, data, mesh)
+        out[variant] = {"state": state, "compiled": compiled, "put": put, "times": []}
+        out[variant]["compile_s"] = time.perf_counter() - t0
+    return out
+
+
+def bench(
+    name: str, preset: str, batch: int, repeats: int, warmup: int, overrides: dict | None = None
+) -> dict:
+    rng = np.random.default_rng(0)
+    init_fn, loss_fn, optim, data = _model(name, preset, batch, rng, overrides or {})
+    runs = _programs(init_fn, loss_fn, optim, data)
+
+    def update(r):
+        r["state"], metrics = r["compiled"](r["state"], r["put"](data))
+        jax.block_until_ready((r["state"], metrics))
+
+    for _ in range(warmup):
+        for r in runs.values():
+            update(r)
+    for _ in range(repeats):
+        for r in runs.values():  # interleaved: drift hits every variant alike
+            t0 = time.perf_counter()
+            update(r)
+            r["times"].append(time.perf_counter() - t0)
+    out = {
+        "model": "nav world model" if name == "wm" else "target tokenizer",
+        "preset": preset,
+        "batch": batch,
+        "params": int(sum(x.size for x in jax.tree.leaves(runs["unsharded"]["state"].params))),
+    }
+    for variant, r in runs.items():
+        t = r["times"]
+        out[variant] = {
+            "median_ms": statistics.median(t) * 1e3,
+            "min_ms": min(t) * 1e3,
+            "max_ms": max(t) * 1e3,
+            "compile_s": r["compile_s"],
+        }
+    base = out["unsharded"]["median_ms"]
+    out["overhead_pct"] = {v: 100 * (out[v]["median_ms"] / base - 1) for v in ("dp", "fsdp")}
+    out["within_5pct"] = all(p <= 5.0 for p in out["overhead_pct"].values())
+    return out
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--models", nargs="+", default=["wm", "tok"], choices=["wm", "tok"])
+    p.add_argument("--preset", default="small", choices=["tiny", "small", "paper"])
+    p.add_argument("--batch", type=int, default=64, help="the trainers' default batch")
+    p.add_argument("--repeats", type=int, default=30, help="timed updates per variant")
+    p.add_argument("--warmup", type=int, default=3, help="untimed updates after compile")
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override a world-model config field, e.g. --set depth=1",
+    )
+    p.add_argument("--out", default=None)
+    args = p.parse_args(argv)
+    overrides = {}
+    for item in args.set:
+        key, _, value = item.partition("=")
+        overrides[key.strip()] = ast.literal_eval(value)
+    report = {**report_header(), "args": vars(args), "results": []}
+    print(f"device: {report['device']}, jax {report['jax']}")
+    print(f"{'model':18s} {'preset':6s} {'unsharded ms':>12s} {'dp ms':>8s} {'fsdp ms':>8s} "
+          f"{'dp %':>6s} {'fsdp %':>6s}")  # fmt: skip
+    for name in args.models:
+        r = bench(name, args.preset, args.batch, args.repeats, args.warmup, overrides)
+        report["results"].append(r)
+        o = r["overhead_pct"]
+        print(
+            f"{r['model']:18s} {args.preset:6s} {r['unsharded']['median_ms']:12.3f} "
+            f"{r['dp']['median_ms']:8.3f} {r['fsdp']['median_ms']:8.3f} "
+            f"{o['dp']:+6.1f} {o['fsdp']:+6.1f}",
+            flush=True,
+        )
+        write_report(report, args.out)  # partial results survive a timeout
+    report["within_5pct"] = all(r["within_5pct"] for r in report["results"])
+    write_report(report, args.out)
+    return report
+
+
+if __name__ == "__main__":
+    main()
