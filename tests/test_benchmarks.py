@@ -2,6 +2,8 @@
 
 import json
 
+import pytest
+
 from benchmarks import envs as env_bench
 from benchmarks import tokenizers as tok_bench
 from benchmarks import world_models as wm_bench
@@ -26,7 +28,9 @@ def test_env_benchmark_smoke(tmp_path):
         ]
     )
     (r,) = report["results"]
-    assert r["physics"]["physics_steps_per_s"] == r["physics"]["control_steps_per_s"] * 10
+    assert r["physics"]["physics_steps_per_s"] == pytest.approx(
+        r["physics"]["control_steps_per_s"] * 10, rel=1e-9
+    )
     assert r["env"]["env_steps_per_s"] > 0 and r["render"]["frames_per_s"] > 0
     assert json.loads(out.read_text())["device"] == report["device"]
 
