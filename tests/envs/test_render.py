@@ -292,3 +292,20 @@ def test_save_image_grid_layout_and_labels(tmp_path):
         save_image_grid(images, tmp_path / "x.png", labels=["a", "b"])
     with pytest.raises(ValueError, match="uint8"):
         save_image_grid(images.astype(np.float32), tmp_path / "x.png")
+
+
+def test_save_image_grid_long_label_runs_over_empty_neighbours(tmp_path):
+    images = np.full((1, 4, 8, 8, 3), 255, np.uint8)  # one row of 4 white 8 px tiles
+    text = "a long caption"
+    spill = np.asarray(
+        Image.open(save_image_grid(images, tmp_path / "a.png", labels=[text, "", "", ""]))
+    )
+    cut = np.asarray(
+        Image.open(save_image_grid(images, tmp_path / "b.png", labels=[text, "x", "", ""]))
+    )
+    ink = lambda grid, x0, x1: (grid[:12, x0:x1] < 128).any()  # noqa: E731
+    second = slice(2 + 10, 2 + 10 + 8)  # the second tile's columns
+    assert ink(spill, second.start, second.stop)  # the caption continues over the empty tile
+    # With a caption of its own, the second tile shows only that ("x"), not the first's tail.
+    np.testing.assert_array_equal(cut[:12, :10], spill[:12, :10])
+    assert (cut[:12, second] != spill[:12, second]).any()

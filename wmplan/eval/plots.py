@@ -21,6 +21,16 @@ def _fit(draw: ImageDraw.ImageDraw, text: str, font, width: int) -> str:
     return text
 
 
+def _free_tiles(row: list[str], c: int) -> int:
+    """How many tiles right of column `c` have an empty label (a long label may use them)."""
+    n = 0
+    for text in row[c + 1 :]:
+        if text:
+            break
+        n += 1
+    return n
+
+
 def save_image_grid(
     images: np.ndarray,
     path: str | os.PathLike,
@@ -36,6 +46,8 @@ def save_image_grid(
       scale: integer nearest-neighbour upscaling of every tile, >= 1.
       labels: optional captions drawn small above the tiles: N of them for [N, ...], and for
         [R, C, ...] either C (one above each column) or R * C (one above each tile, row-major).
+        A caption is cut to its tile's width, or runs on over the next tiles whose captions
+        are empty.
 
     Returns:
       The path written, as a string.
@@ -79,8 +91,9 @@ def save_image_grid(
         for c in range(cols):
             x = _GAP + c * (w + _GAP)
             if has_band:
-                text = labels[r * cols + c] if per_tile else labels[c]
-                draw.text((x, y), _fit(draw, text, font, w), fill=_TEXT, font=font)
+                row = labels[r * cols : (r + 1) * cols] if per_tile else labels
+                room = w + _free_tiles(row, c) * (w + _GAP)  # spills over empty neighbours
+                draw.text((x, y), _fit(draw, row[c], font, room), fill=_TEXT, font=font)
             tile = images[r, c].repeat(scale, axis=0).repeat(scale, axis=1)
             canvas.paste(Image.fromarray(tile), (x, y + (band if has_band else 0)))
         y += h + _GAP + (band if has_band else 0)
