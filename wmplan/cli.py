@@ -42,6 +42,30 @@ def _cmd_tasks(args) -> int:
     return 0
 
 
+def _add_token_training_flags(p: argparse.ArgumentParser, *, batch_size: int, example: str):
+    """The flags of the trainers that run on a tokenizer's tokens (world model, IDM)."""
+    p.add_argument("--tokenizer", required=True, help="run directory of a trained tokenizer")
+    p.add_argument("--data", required=True, help="dataset directory (encoded to tokens once)")
+    p.add_argument("--out", required=True, help="run directory (resumes if it exists)")
+    p.add_argument("--preset", default="small", choices=["tiny", "small", "paper"])
+    p.add_argument("--steps", type=int, default=10_000)
+    p.add_argument("--batch-size", type=int, default=batch_size)
+    p.add_argument("--lr", type=float, default=1e-4)
+    p.add_argument("--frame-skip", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--log-every", type=int, default=100)
+    p.add_argument("--ckpt-every", type=int, default=1000)
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help=f"override {example}",
+    )
+    p.add_argument("--no-progress", action="store_true")
+    _add_parallel_flags(p, training=True)
+
+
 def _add_parallel_flags(parser: argparse.ArgumentParser, *, training: bool) -> None:
     """Flags for several devices and hosts (docs/scaling.md); without them nothing changes."""
     g = parser.add_argument_group("devices and hosts (docs/scaling.md)")
@@ -432,49 +456,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     w = tsub.add_parser("world-model", help="train a nav (CDiT) or manip (block-causal) model")
     w.add_argument("--kind", required=True, choices=["nav", "manip"])
-    w.add_argument("--tokenizer", required=True, help="run directory of a trained tokenizer")
-    w.add_argument("--data", required=True, help="dataset directory (encoded to tokens once)")
-    w.add_argument("--out", required=True, help="run directory (resumes if it exists)")
-    w.add_argument("--preset", default="small", choices=["tiny", "small", "paper"])
-    w.add_argument("--steps", type=int, default=10_000)
-    w.add_argument("--batch-size", type=int, default=64)
-    w.add_argument("--lr", type=float, default=1e-4)
-    w.add_argument("--frame-skip", type=int, default=1)
-    w.add_argument("--seed", type=int, default=0)
-    w.add_argument("--log-every", type=int, default=100)
-    w.add_argument("--ckpt-every", type=int, default=1000)
-    w.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override a world-model config field, e.g. --set depth=4",
+    _add_token_training_flags(
+        w, batch_size=64, example="a world-model config field, e.g. --set depth=4"
     )
-    w.add_argument("--no-progress", action="store_true")
-    _add_parallel_flags(w, training=True)
     w.set_defaults(fn=_cmd_train_world_model)
 
     d = tsub.add_parser("idm", help="train the inverse dynamics model on token pairs")
-    d.add_argument("--tokenizer", required=True, help="run directory of a trained tokenizer")
-    d.add_argument("--data", required=True, help="dataset directory (encoded to tokens once)")
-    d.add_argument("--out", required=True, help="run directory (resumes if it exists)")
-    d.add_argument("--preset", default="small", choices=["tiny", "small", "paper"])
-    d.add_argument("--steps", type=int, default=10_000)
-    d.add_argument("--batch-size", type=int, default=128)
-    d.add_argument("--lr", type=float, default=1e-4)
-    d.add_argument("--frame-skip", type=int, default=1)
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--log-every", type=int, default=100)
-    d.add_argument("--ckpt-every", type=int, default=1000)
-    d.add_argument(
-        "--set",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override an IDM config field, e.g. --set depth=2",
-    )
-    d.add_argument("--no-progress", action="store_true")
-    _add_parallel_flags(d, training=True)
+    _add_token_training_flags(d, batch_size=128, example="an IDM config field, e.g. --set depth=2")
     d.set_defaults(fn=_cmd_train_idm)
 
     s = sub.add_parser("eval", help="evaluate trained models")
