@@ -42,270 +42,31 @@ Usage::
 
 from __future__ import annotations
 
-import dataclasses
 import math
-import numbers
 from typing import Any
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
-from wmplan.nn.layers import (
-    AdaLNModulation,
-    Attention,
-    Mlp,
-    dot_product_attention,
-    modulate,
-    timestep_embedding,
-)
 from wmplan.tokenizers.fsq import FSQ
 from wmplan.world_models import maskgit
 
-PRESETS = ("tiny", "small", "paper")
-HEADS = ("full", "factorized")
-_DTYPES = ("float32", "bfloat16")
-_init = nn.initializers.normal(stddev=0.02)
-_dense_init = nn.initializers.xavier_uniform()
+# The config and the network live in nav_config.py and nav_net.py; their names are
+# re-exported here so `from wmplan.world_models.nav import ...` and `nav.X` keep working.
+from wmplan.world_models.nav_config import _DTYPES as _DTYPES
+from wmplan.world_models.nav_config import HEADS as HEADS
+from wmplan.world_models.nav_config import PRESETS as PRESETS
+from wmplan.world_models.nav_config import NavConfig
+from wmplan.world_models.nav_config import preset as preset
+from wmplan.world_models.nav_net import _TIME_FEATURES as _TIME_FEATURES
+from wmplan.world_models.nav_net import CDiTBlock as CDiTBlock
+from wmplan.world_models.nav_net import HistoryCache, NavCDiT
+from wmplan.world_models.nav_net import _cross_attention as _cross_attention
+from wmplan.world_models.nav_net import _dense_init as _dense_init
+from wmplan.world_models.nav_net import _init as _init
+
 _NEG = -1e9  # logit of the padding levels of the factorised head (finite: no 0 * inf NaNs)
-_TIME_FEATURES = 256
-
-
-@dataclasses.dataclass(frozen=True)
-class NavConfig:
-    """Hyperparameters of the navigation world model (defaults: the `small` sizes).
-
-    Attributes:
-      num_tokens: N tokens per frame (CompACT: 8 or 16).
-      vocab_size: V token ids; the mask id is V.
-      levels: FSQ levels of the tokens (prod = V for the factorised head).
-      context: tau history frames (paper: 4).
-      action_dim: A (nav: 3 = dx, dy, dyaw).
-      depth, dim, mlp_dim, heads: transformer sizes (paper, Tab. 6: 12 / 768 / 3072 / 12).
-      head: "full" (V-way softmax) or "factorized" (one softmax per FSQ channel).
-      history_mask_prob: training: probability that an example's history is masked at all.
-      history_mask_max_ratio: training: per-frame mask ratios are drawn from U[0, this).
-      history_mask_infer: inference: probability of masking each history token (paper 0.2).
-      mask_method: MaskGIT schedule of training ratios and decoding.
-      decode_steps: unmasking steps; None = N // 2 (the paper's 8 for 16 tokens, 4 for 8),
-        see `num_decode_steps`.
-      temperature, choice_temperature: decoding defaults (see `maskgit.decode`).
-      dtype: compute dtype "float32" | "bfloat16" (parameters and logits stay float32).
-    """
-
-    num_tokens: int = 16
-    vocab_size: int = 64_000
-    levels: tuple[int, ...] = (8, 8, 8, 5, 5, 5)
-    context: int = 4
-    action_dim: int = 3
-    depth: int = 6
-    dim: int = 384
-    mlp_dim: int = 1536
-    heads: int = 6
-    head: str = "full"
-    history_mask_prob: float = 1.0
-    history_mask_max_ratio: float = 0.5
-    history_mask_infer: float = 0.2
-    mask_method: str = "cosine"
-    decode_steps: int | None = None
-    temperature: float = 1.0
-    choice_temperature: float = 4.5
-    dtype: str = "float32"
-
-    def __post_init__(self):
-        ints = ("num_tokens", "vocab_size", "context", "action_dim", "depth", "dim", "mlp_dim")
-        for name in (*ints, "heads"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
-                raise ValueError(f"NavConfig.{name} must be a positive int; got {value!r}")
-        if self.vocab_size < 2:
-            raise ValueError(f"NavConfig.vocab_size must be >= 2; got {self.vocab_size}")
-        if self.dim % self.heads:
-            raise ValueError(
-                f"NavConfig.dim={self.dim} must be divisible by NavConfig.heads={self.heads}"
-            )
-        if self.head not in HEADS:
-            raise ValueError(f"NavConfig.head must be one of {HEADS}; got {self.head!r}")
-        try:
-            fsq = FSQ(tuple(self.levels))
-        except ValueError as e:
-            raise ValueError(f"NavConfig.levels: {e}") from None
-        object.__setattr__(self, "levels", fsq.levels)
-        if self.head == "factorized" and fsq.codebook_size != self.vocab_size:
-            raise ValueError(
-                f"NavConfig.levels must satisfy prod(levels) == vocab_size for the factorized "
-                f"head; got prod({fsq.levels}) = {fsq.codebook_size}, vocab_size "
-                f"{self.vocab_size}"
-            )
-        for name, hi_closed in (
-            ("history_mask_prob", True),
-            ("history_mask_max_ratio", True),
-            ("history_mask_infer", False),
-        ):
-            value = getattr(self, name)
-            ok = isinstance(value, numbers.Real) and (
-                0.0 <= value <= 1.0 if hi_closed else 0.0 <= value < 1.0
-            )
-            if not ok:
-                bounds = "[0, 1]" if hi_closed else "[0, 1)"
-                raise ValueError(f"NavConfig.{name} must be a float in {bounds}; got {value!r}")
-        try:
-            maskgit.mask_schedule(0.0, self.mask_method)
-        except ValueError as e:
-            raise ValueError(f"NavConfig.mask_method: {e}") from None
-        steps = self.decode_steps
-        if steps is not None and (
-            isinstance(steps, bool) or not isinstance(steps, numbers.Integral) or steps < 1
-        ):
-            raise ValueError(f"NavConfig.decode_steps must be None or an int >= 1; got {steps!r}")
-        for name in ("temperature", "choice_temperature"):
-            value = getattr(self, name)
-            if not isinstance(value, numbers.Real) or value < 0:
-                raise ValueError(f"NavConfig.{name} must be a float >= 0; got {value!r}")
-        if self.dtype not in _DTYPES:
-            raise ValueError(f"NavConfig.dtype must be one of {_DTYPES}; got {self.dtype!r}")
-
-    @property
-    def num_decode_steps(self) -> int:
-        """`decode_steps`, or N // 2 (>= 1) when None: CompACT uses 8 for 16 tokens, 4 for 8."""
-        return self.decode_steps if self.decode_steps is not None else max(1, self.num_tokens // 2)
-
-
-def preset(name: str, **overrides: Any) -> NavConfig:
-    """`tiny` (CPU tests: depth 2, width 32, N = 8), `small` (one GPU, minutes: depth 6,
-    width 384, N = 16), `paper` (Tab. 6: depth 12, width 768, MLP 3072, 12 heads, N = 16).
-    All use V = 64,000 (FSQ (8, 8, 8, 5, 5, 5)) unless `overrides` (NavConfig fields) say
-    otherwise, e.g. ``preset("tiny", levels=(4, 4), vocab_size=16)``."""
-    sizes = {
-        "tiny": dict(num_tokens=8, depth=2, dim=32, mlp_dim=64, heads=2),
-        "small": dict(num_tokens=16, depth=6, dim=384, mlp_dim=1536, heads=6),
-        "paper": dict(num_tokens=16, depth=12, dim=768, mlp_dim=3072, heads=12),
-    }
-    if name not in sizes:
-        raise ValueError(f"unknown nav world model preset {name!r}; expected one of {PRESETS}")
-    return NavConfig(**{**sizes[name], **overrides})
-
-
-# -- modules -----------------------------------------------------------------------------------
-
-
-@struct.dataclass
-class HistoryCache:
-    """Per-layer cross-attention keys/values of a history window (S = tau * N)."""
-
-    k: jax.Array  # f32/bf16 [L, Bh, S, H, Dh]
-    v: jax.Array  # f32/bf16 [L, Bh, S, H, Dh]
-
-
-def _cross_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
-    """q [Bq, T, H, Dh] to k, v [Bk, S, H, Dh] with Bq = Bk * M (row b * M + m reads row b).
-
-    The M query rows that share a history are folded into the query axis, [Bk, M * T, ...]:
-    exact (cross-attention has no mask across queries) and K/V are never copied.
-    """
-    bq, t, h, d = q.shape
-    bk = k.shape[0]
-    if bq == bk:
-        return dot_product_attention(q, k, v)
-    out = dot_product_attention(q.reshape(bk, (bq // bk) * t, h, d), k, v)
-    return out.reshape(bq, t, h, d)
-
-
-class CDiTBlock(nn.Module):
-    """adaLN-Zero self-attention, cross-attention to the history, FFN (see module docstring).
-
-    `history_kv(h [Bh, S, C]) -> (k, v) [Bh, S, H, Dh]`;
-    `__call__(x [B, N, C], cond [B, C], k, v) -> [B, N, C]` with B a multiple of Bh.
-    """
-
-    dim: int
-    num_heads: int
-    mlp_dim: int
-    dtype: Any = jnp.float32
-
-    def setup(self):
-        hd = self.dim // self.num_heads
-        dense = dict(dtype=self.dtype, kernel_init=_dense_init)
-        self.modulation = AdaLNModulation(9, self.dim, self.dtype)
-        self.norm = nn.LayerNorm(use_scale=False, use_bias=False, dtype=self.dtype)
-        self.self_attn = Attention(self.num_heads, dtype=self.dtype)
-        self.cross_query = nn.DenseGeneral((self.num_heads, hd), **dense)
-        self.history_norm = nn.LayerNorm(dtype=self.dtype)
-        self.history_proj = nn.DenseGeneral((2, self.num_heads, hd), **dense)
-        self.cross_out = nn.DenseGeneral(self.dim, axis=(-2, -1), **dense)
-        self.mlp = Mlp(self.mlp_dim, dtype=self.dtype)
-
-    def history_kv(self, h: jax.Array) -> tuple[jax.Array, jax.Array]:
-        kv = self.history_proj(self.history_norm(h))  # [Bh, S, 2, H, Dh]
-        return kv[:, :, 0], kv[:, :, 1]
-
-    def __call__(self, x: jax.Array, cond: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
-        s_sa, c_sa, g_sa, s_ca, c_ca, g_ca, s_ff, c_ff, g_ff = self.modulation(cond)
-        x = x + g_sa * self.self_attn(modulate(self.norm(x), s_sa, c_sa))
-        q = self.cross_query(modulate(self.norm(x), s_ca, c_ca))  # [B, N, H, Dh]
-        x = x + g_ca * self.cross_out(_cross_attention(q, k, v))
-        return x + g_ff * self.mlp(modulate(self.norm(x), s_ff, c_ff))
-
-
-class NavCDiT(nn.Module):
-    """The network: `history_kv` (the cache) and `future_logits`; `__call__` runs both.
-
-    history i32 [Bh, tau, N], tokens i32 [B, N], action f32 [B, A], rel_time f32 [B]
-    -> f32 [B, N, out_dim] (ids in [0, vocab_size]; vocab_size is the mask id).
-    """
-
-    num_tokens: int
-    context: int
-    vocab_size: int
-    out_dim: int
-    dim: int
-    depth: int
-    num_heads: int
-    mlp_dim: int
-    dtype: Any = jnp.float32
-
-    def setup(self):
-        dim, dtype = self.dim, self.dtype
-        self.token_embed = nn.Embed(self.vocab_size + 1, dim, embedding_init=_init, dtype=dtype)
-        self.token_pos = self.param("token_pos", _init, (self.num_tokens, dim), jnp.float32)
-        # Frames 0..tau-1 are the history (oldest first), frame tau the predicted one.
-        self.frame_pos = self.param("frame_pos", _init, (self.context + 1, dim), jnp.float32)
-        self.action_embed = Mlp(dim, dim, dtype=dtype)
-        self.time_embed = Mlp(dim, dim, dtype=dtype)
-        self.blocks = [
-            CDiTBlock(dim, self.num_heads, self.mlp_dim, dtype) for _ in range(self.depth)
-        ]
-        self.final_modulation = AdaLNModulation(2, dim, dtype)
-        self.final_norm = nn.LayerNorm(use_scale=False, use_bias=False, dtype=dtype)
-        self.head = nn.Dense(self.out_dim, dtype=dtype, kernel_init=nn.initializers.zeros)
-
-    def history_kv(self, history: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """history i32 [Bh, tau, N] -> (k, v) each [L, Bh, tau * N, H, Dh]."""
-        bh, tau, n = history.shape
-        pos = self.token_pos[None, :] + self.frame_pos[:tau, None]  # f32 [tau, N, C]
-        h = self.token_embed(history) + pos.astype(self.dtype)
-        h = h.reshape(bh, tau * n, self.dim)
-        kvs = [block.history_kv(h) for block in self.blocks]
-        return jnp.stack([k for k, _ in kvs]), jnp.stack([v for _, v in kvs])
-
-    def future_logits(
-        self, tokens: jax.Array, action: jax.Array, rel_time: jax.Array, k: jax.Array, v: jax.Array
-    ) -> jax.Array:
-        """tokens i32 [B, N], action f32 [B, A], rel_time f32 [B], k/v [L, Bh, S, H, Dh]."""
-        pos = self.token_pos + self.frame_pos[self.context]  # f32 [N, C]
-        x = self.token_embed(tokens) + pos.astype(self.dtype)  # [B, N, C]
-        time = timestep_embedding(rel_time, _TIME_FEATURES).astype(self.dtype)
-        cond = self.action_embed(action.astype(self.dtype)) + self.time_embed(time)  # [B, C]
-        for i, block in enumerate(self.blocks):
-            x = block(x, cond, k[i], v[i])
-        shift, scale = self.final_modulation(cond)
-        x = modulate(self.final_norm(x), shift, scale)
-        return self.head(x).astype(jnp.float32)
-
-    def __call__(self, history, tokens, action, rel_time):
-        return self.future_logits(tokens, action, rel_time, *self.history_kv(history))
 
 
 # -- validation ----------------------------------------------------------------------------------

@@ -1,0 +1,146 @@
+"""The Flax network of the navigation world model: `NavCDiT` (`history_kv`, the cached
+history keys/values, and `future_logits`), its `CDiTBlock`, the cross-attention helper that
+serves B = Bh * M queries from one history cache, and the `HistoryCache` container.
+
+The architecture is described in wmplan/world_models/nav.py's docstring; `NavWorldModel`
+there wraps this network and re-exports these names.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from wmplan.nn.layers import (
+    AdaLNModulation,
+    Attention,
+    Mlp,
+    dot_product_attention,
+    modulate,
+    timestep_embedding,
+)
+
+_init = nn.initializers.normal(stddev=0.02)
+_dense_init = nn.initializers.xavier_uniform()
+_TIME_FEATURES = 256
+
+
+@struct.dataclass
+class HistoryCache:
+    """Per-layer cross-attention keys/values of a history window (S = tau * N)."""
+
+    k: jax.Array  # f32/bf16 [L, Bh, S, H, Dh]
+    v: jax.Array  # f32/bf16 [L, Bh, S, H, Dh]
+
+
+def _cross_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
+    """q [Bq, T, H, Dh] to k, v [Bk, S, H, Dh] with Bq = Bk * M (row b * M + m reads row b).
+
+    The M query rows that share a history are folded into the query axis, [Bk, M * T, ...]:
+    exact (cross-attention has no mask across queries) and K/V are never copied.
+    """
+    bq, t, h, d = q.shape
+    bk = k.shape[0]
+    if bq == bk:
+        return dot_product_attention(q, k, v)
+    out = dot_product_attention(q.reshape(bk, (bq // bk) * t, h, d), k, v)
+    return out.reshape(bq, t, h, d)
+
+
+class CDiTBlock(nn.Module):
+    """adaLN-Zero self-attention, cross-attention to the history, FFN (nav.py's docstring).
+
+    `history_kv(h [Bh, S, C]) -> (k, v) [Bh, S, H, Dh]`;
+    `__call__(x [B, N, C], cond [B, C], k, v) -> [B, N, C]` with B a multiple of Bh.
+    """
+
+    dim: int
+    num_heads: int
+    mlp_dim: int
+    dtype: Any = jnp.float32
+
+    def setup(self):
+        hd = self.dim // self.num_heads
+        dense = dict(dtype=self.dtype, kernel_init=_dense_init)
+        self.modulation = AdaLNModulation(9, self.dim, self.dtype)
+        self.norm = nn.LayerNorm(use_scale=False, use_bias=False, dtype=self.dtype)
+        self.self_attn = Attention(self.num_heads, dtype=self.dtype)
+        self.cross_query = nn.DenseGeneral((self.num_heads, hd), **dense)
+        self.history_norm = nn.LayerNorm(dtype=self.dtype)
+        self.history_proj = nn.DenseGeneral((2, self.num_heads, hd), **dense)
+        self.cross_out = nn.DenseGeneral(self.dim, axis=(-2, -1), **dense)
+        self.mlp = Mlp(self.mlp_dim, dtype=self.dtype)
+
+    def history_kv(self, h: jax.Array) -> tuple[jax.Array, jax.Array]:
+        kv = self.history_proj(self.history_norm(h))  # [Bh, S, 2, H, Dh]
+        return kv[:, :, 0], kv[:, :, 1]
+
+    def __call__(self, x: jax.Array, cond: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
+        s_sa, c_sa, g_sa, s_ca, c_ca, g_ca, s_ff, c_ff, g_ff = self.modulation(cond)
+        x = x + g_sa * self.self_attn(modulate(self.norm(x), s_sa, c_sa))
+        q = self.cross_query(modulate(self.norm(x), s_ca, c_ca))  # [B, N, H, Dh]
+        x = x + g_ca * self.cross_out(_cross_attention(q, k, v))
+        return x + g_ff * self.mlp(modulate(self.norm(x), s_ff, c_ff))
+
+
+class NavCDiT(nn.Module):
+    """The network: `history_kv` (the cache) and `future_logits`; `__call__` runs both.
+
+    history i32 [Bh, tau, N], tokens i32 [B, N], action f32 [B, A], rel_time f32 [B]
+    -> f32 [B, N, out_dim] (ids in [0, vocab_size]; vocab_size is the mask id).
+    """
+
+    num_tokens: int
+    context: int
+    vocab_size: int
+    out_dim: int
+    dim: int
+    depth: int
+    num_heads: int
+    mlp_dim: int
+    dtype: Any = jnp.float32
+
+    def setup(self):
+        dim, dtype = self.dim, self.dtype
+        self.token_embed = nn.Embed(self.vocab_size + 1, dim, embedding_init=_init, dtype=dtype)
+        self.token_pos = self.param("token_pos", _init, (self.num_tokens, dim), jnp.float32)
+        # Frames 0..tau-1 are the history (oldest first), frame tau the predicted one.
+        self.frame_pos = self.param("frame_pos", _init, (self.context + 1, dim), jnp.float32)
+        self.action_embed = Mlp(dim, dim, dtype=dtype)
+        self.time_embed = Mlp(dim, dim, dtype=dtype)
+        self.blocks = [
+            CDiTBlock(dim, self.num_heads, self.mlp_dim, dtype) for _ in range(self.depth)
+        ]
+        self.final_modulation = AdaLNModulation(2, dim, dtype)
+        self.final_norm = nn.LayerNorm(use_scale=False, use_bias=False, dtype=dtype)
+        self.head = nn.Dense(self.out_dim, dtype=dtype, kernel_init=nn.initializers.zeros)
+
+    def history_kv(self, history: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """history i32 [Bh, tau, N] -> (k, v) each [L, Bh, tau * N, H, Dh]."""
+        bh, tau, n = history.shape
+        pos = self.token_pos[None, :] + self.frame_pos[:tau, None]  # f32 [tau, N, C]
+        h = self.token_embed(history) + pos.astype(self.dtype)
+        h = h.reshape(bh, tau * n, self.dim)
+        kvs = [block.history_kv(h) for block in self.blocks]
+        return jnp.stack([k for k, _ in kvs]), jnp.stack([v for _, v in kvs])
+
+    def future_logits(
+        self, tokens: jax.Array, action: jax.Array, rel_time: jax.Array, k: jax.Array, v: jax.Array
+    ) -> jax.Array:
+        """tokens i32 [B, N], action f32 [B, A], rel_time f32 [B], k/v [L, Bh, S, H, Dh]."""
+        pos = self.token_pos + self.frame_pos[self.context]  # f32 [N, C]
+        x = self.token_embed(tokens) + pos.astype(self.dtype)  # [B, N, C]
+        time = timestep_embedding(rel_time, _TIME_FEATURES).astype(self.dtype)
+        cond = self.action_embed(action.astype(self.dtype)) + self.time_embed(time)  # [B, C]
+        for i, block in enumerate(self.blocks):
+            x = block(x, cond, k[i], v[i])
+        shift, scale = self.final_modulation(cond)
+        x = modulate(self.final_norm(x), shift, scale)
+        return self.head(x).astype(jnp.float32)
+
+    def __call__(self, history, tokens, action, rel_time):
+        return self.future_logits(tokens, action, rel_time, *self.history_kv(history))
