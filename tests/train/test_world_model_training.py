@@ -223,3 +223,26 @@ def test_run_validation():
         WorldModelRun(kind="nav", steps=0).validate()
     with pytest.raises(ValueError, match="lr"):
         WorldModelRun(kind="nav", lr=0.0).validate()
+
+
+def test_agent_from_run_picks_the_planner_for_the_run(tiny, nav_run, manip_run, tmp_path):
+    import shutil
+
+    from wmplan.data.format import Dataset
+    from wmplan.planning.agent import Agent, AgentConfig
+
+    assert Agent.from_run(str(nav_run)).config == AgentConfig()  # nav: the paper's planner
+    agent = Agent.from_run(str(manip_run))
+    high = tuple(float(v) for v in Dataset(tiny.data).metadata["action_high"])
+    cfg = agent.config
+    assert cfg.parametrization == "free" and cfg.max_step == high
+    assert cfg.horizon == agent.world_model.horizon == 3  # min(8, the trained horizon)
+    # Without the dataset the bounds are unknown: a clear error asking for a config.
+    moved = tmp_path / "wm"
+    shutil.copytree(manip_run, moved)
+    run = json.loads((moved / "config.json").read_text())
+    run["data"]["path"] = str(tmp_path / "gone")
+    (moved / "config.json").write_text(json.dumps(run))
+    with pytest.raises(ValueError, match="config: .* pass an AgentConfig"):
+        Agent.from_run(str(moved))
+    assert Agent.from_run(str(moved), AgentConfig(max_step=(0.1,) * ACTION_DIM)) is not None

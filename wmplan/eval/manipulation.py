@@ -47,7 +47,7 @@ import numpy as np
 
 from wmplan.eval.plots import save_image_grid
 from wmplan.planning import mpc
-from wmplan.planning.agent import Agent, AgentConfig
+from wmplan.planning.agent import Agent, AgentConfig, manipulation_config
 from wmplan.planning.hierarchical import HierarchicalAgent
 
 TASKS = ("manipulator", "push")
@@ -121,19 +121,10 @@ def task_spec(env: Any, tolerance: float | None = None, yaw_tolerance: Any = "en
 
 
 def default_config(env: Any, world_model: Any, **overrides: Any) -> AgentConfig:
-    """A manipulation planner: CEM over free action sequences within the env's bounds, H =
-    min(8, the world model's trained horizon), N 64, K 6, I 2, M 1, latent cost; `overrides`
-    replace fields."""
-    fields = dict(
-        parametrization="free",
-        horizon=min(8, int(getattr(world_model, "horizon", 8))),
-        population=64,
-        elites=6,
-        iterations=2,
-        rollouts=1,
-        max_step=tuple(float(v) for v in env.action_high),
-    )
-    return AgentConfig(**{**fields, **overrides})
+    """A manipulation planner within the env's bounds (`planning.agent.manipulation_config`:
+    free action sequences, H = min(8, the world model's trained horizon), N 64, K 6, I 2,
+    M 1, latent cost); `overrides` replace fields."""
+    return manipulation_config(env.action_high, world_model, **overrides)
 
 
 def _summary(m: dict[str, Any], spec: TaskSpec, low: np.ndarray, high: np.ndarray):

@@ -29,7 +29,9 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import json
 import numbers
+import pathlib
 from collections.abc import Callable
 from typing import Any
 
@@ -37,6 +39,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from wmplan.data.metadata import read_metadata
 from wmplan.planning import cem, costs
 from wmplan.planning.parametrize import NAV_MAX_STEP, FreeSequence, StraightLine
 
@@ -137,6 +140,47 @@ class AgentConfig:
             high=self.max_step,
             std_fraction=self.std_fraction,
         )
+
+
+def manipulation_config(
+    action_high: tuple[float, ...], world_model: Any, **overrides: Any
+) -> AgentConfig:
+    """The manipulation planner: CEM over free action sequences within |a_i| <= action_high[i],
+    H = min(8, the world model's trained horizon), N 64, K 6, I 2, M 1, latent cost;
+    `overrides` replace fields."""
+    fields = dict(
+        parametrization="free",
+        horizon=min(8, int(getattr(world_model, "horizon", 8))),
+        population=64,
+        elites=6,
+        iterations=2,
+        rollouts=1,
+        max_step=tuple(float(v) for v in action_high),
+    )
+    return AgentConfig(**{**fields, **overrides})
+
+
+def run_config(wm_run_dir: str, world_model: Any) -> AgentConfig:
+    """The default planner for a trained world-model run: the paper's (`AgentConfig()`) for a
+    nav model, `manipulation_config` within the training data's action bounds (read from
+    the dataset the run names) for any other kind.
+
+    Raises:
+      ValueError naming `config` when a manip run's dataset (its bounds) cannot be read.
+    """
+    run = json.loads((pathlib.Path(wm_run_dir) / "config.json").read_text())
+    if run["world_model"]["kind"] == "nav":
+        return AgentConfig()
+    data = run["data"]["path"]
+    try:
+        high = read_metadata(data)["action_high"]
+    except (FileNotFoundError, ValueError) as e:
+        raise ValueError(
+            f"config: {wm_run_dir} is a {run['world_model']['kind']} world model; its action "
+            f"bounds come from its dataset {data}, which cannot be read ({e}); pass an "
+            "AgentConfig (e.g. planning.agent.manipulation_config(env.action_high, wm))"
+        ) from e
+    return manipulation_config(tuple(high), world_model)
 
 
 @struct.dataclass
@@ -263,10 +307,13 @@ class Agent:
     @classmethod
     def from_run(cls, wm_run_dir: str, config: AgentConfig | None = None, **kwargs) -> Agent:
         """An agent over a trained world-model run (and the tokenizer run it names), via
-        `wmplan.train.world_model.load_world_model`; ``kwargs`` go to the constructor."""
+        `wmplan.train.world_model.load_world_model`; ``kwargs`` go to the constructor.
+        `config` None: `run_config` (nav: the paper's planner; manip: free action sequences
+        within the training data's bounds)."""
         from wmplan.train.world_model import load_world_model
 
         wm, wm_params, tok, tok_params = load_world_model(wm_run_dir)
+        config = run_config(wm_run_dir, wm) if config is None else config
         return cls(tok, tok_params, wm, wm_params, config, **kwargs)
 
     # -- public, jitted -------------------------------------------------------------------
