@@ -1,18 +1,18 @@
-"""Helpers shared by the benchmark scripts: timing with compile excluded, report I/O."""
+"""The benchmark scripts' helpers, over `wmplan.bench.timing` (the latency suite's): timing
+with compile excluded, the run header, atomic JSON reports."""
 
 from __future__ import annotations
 
-import datetime
-import json
-import os
-import statistics
 import time
 
 import jax
 
+from wmplan.bench import timing
+
 
 def time_fn(fn, *args, repeats: int) -> dict:
-    """Compile + warm-up call, then `repeats` timed calls, each under `block_until_ready`.
+    """The first call (compile + run) timed on its own, then `timing.time_calls` (one warm-up,
+    `repeats` timed calls, each under `block_until_ready`).
 
     Returns:
       {"compile_s", "median_s", "min_s", "max_s"}.
@@ -20,36 +20,20 @@ def time_fn(fn, *args, repeats: int) -> dict:
     t0 = time.perf_counter()
     jax.block_until_ready(fn(*args))
     compile_s = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(fn(*args))
-        times.append(time.perf_counter() - t0)
+    t = timing.time_calls(lambda: fn(*args), repeats=repeats)
     return {
         "compile_s": compile_s,
-        "median_s": statistics.median(times),
-        "min_s": min(times),
-        "max_s": max(times),
+        "median_s": t["median_ms"] / 1e3,
+        "min_s": t["min_ms"] / 1e3,
+        "max_s": t["max_ms"] / 1e3,
     }
 
 
-def report_header() -> dict:
-    """Date, device kind, platform and jax version of this run."""
-    dev = jax.devices()[0]
-    return {
-        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
-        "device": dev.device_kind,
-        "platform": dev.platform,
-        "jax": jax.__version__,
-    }
+report_header = timing.report_header  # date, device, platform, versions, XLA flags
 
 
 def write_report(report: dict, path: str | None) -> None:
     """Writes `report` as JSON to `path` atomically (no-op when `path` is None)."""
-    if not path:
-        return
-    tmp = path + ".tmp"
-    with open(tmp, "w") as f:
-        json.dump(report, f, indent=1)
-    os.replace(tmp, path)
-    print("wrote", path)
+    if path:
+        timing.write_json(report, path)
+        print("wrote", path)
