@@ -1,5 +1,7 @@
 """Every registered task: jit reset/step, shapes and dtypes, no NaN, bad inputs."""
 
+import os
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -87,3 +89,17 @@ def test_observe_rerenders_the_state(task):
     again = jax.jit(env.observe)(state)
     assert set(again) == set(state.obs)
     np.testing.assert_array_equal(again["image"], state.obs["image"])
+
+
+def test_importing_the_tasks_prints_nothing():
+    """MJX's missing optional Warp backend and dm_control's OpenGL probe stay quiet."""
+    import subprocess
+    import sys
+
+    code = "import wmplan.envs.nav, wmplan.envs.push, wmplan.envs.manipulator"
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "MUJOCO_GL")}
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True
+    )
+    assert out.stdout == "" and "Failed to import" not in out.stderr
+    assert "GLFWError" not in out.stderr

@@ -35,18 +35,24 @@ exploration policy below, which grasps and flings the ball):
 from __future__ import annotations
 
 import dataclasses
+import warnings
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from dm_control.suite import common
-from dm_control.utils import xml_tools
 from lxml import etree
 from mujoco import mjx
 
 from wmplan.envs import render
 from wmplan.envs.base import MjxEnv, ScriptedPolicy, State, positions, wrap_angle
+
+# dm_control probes for an OpenGL backend on import (GLFW warns without a display); wmplan
+# renders in JAX and uses dm_control only for the model's XML.
+with warnings.catch_warnings():
+    warnings.simplefilter("ignore")
+    from dm_control.suite import common
+    from dm_control.utils import xml_tools
 
 ARM_JOINTS = (
     "arm_root", "arm_shoulder", "arm_elbow", "arm_wrist", "finger", "fingertip", "thumb",
