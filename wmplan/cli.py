@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import functools
 import pathlib
 import sys
 from typing import Any
@@ -253,41 +254,10 @@ def _cmd_eval_tokenizer(args) -> int:
     return 0
 
 
-def _cmd_train_world_model(args) -> int:
-    mesh = _parallel_setup(args, local=False)
-    from wmplan.train.world_model import WorldModelRun, train_world_model
-
-    overrides = _parse_overrides(args.set)
-    run = WorldModelRun(
-        kind=args.kind,
-        preset=args.preset,
-        overrides=tuple(sorted(overrides.items())),
-        batch_size=args.batch_size,
-        steps=args.steps,
-        lr=args.lr,
-        frame_skip=args.frame_skip,
-        seed=args.seed,
-        log_every=args.log_every,
-        ckpt_every=args.ckpt_every,
-    )
-    _, _, history = train_world_model(
-        args.tokenizer,
-        args.data,
-        args.out,
-        run,
-        progress=not args.no_progress,
-        mesh=mesh,
-        fsdp=args.fsdp,
-    )
-    _print_trained(f"{args.kind} world model", history)
-    return 0
-
-
-def _cmd_train_idm(args) -> int:
-    mesh = _parallel_setup(args, local=False)
-    from wmplan.train.idm import IDMRun, train_idm
-
-    run = IDMRun(
+def _train_on_tokens(args, mesh, what: str, make_run, train) -> int:
+    """`train world-model` / `train idm`: the run from the shared flags (`make_run(**fields)`),
+    trained with `train(tokenizer, data, out, run, ...)` on `mesh`."""
+    run = make_run(
         preset=args.preset,
         overrides=tuple(sorted(_parse_overrides(args.set).items())),
         batch_size=args.batch_size,
@@ -298,7 +268,7 @@ def _cmd_train_idm(args) -> int:
         log_every=args.log_every,
         ckpt_every=args.ckpt_every,
     )
-    _, _, history = train_idm(
+    _, _, history = train(
         args.tokenizer,
         args.data,
         args.out,
@@ -307,8 +277,23 @@ def _cmd_train_idm(args) -> int:
         mesh=mesh,
         fsdp=args.fsdp,
     )
-    _print_trained("IDM", history)
+    _print_trained(what, history)
     return 0
+
+
+def _cmd_train_world_model(args) -> int:
+    mesh = _parallel_setup(args, local=False)  # before the trainers import anything
+    from wmplan.train.world_model import WorldModelRun, train_world_model
+
+    make_run = functools.partial(WorldModelRun, kind=args.kind)
+    return _train_on_tokens(args, mesh, f"{args.kind} world model", make_run, train_world_model)
+
+
+def _cmd_train_idm(args) -> int:
+    mesh = _parallel_setup(args, local=False)
+    from wmplan.train.idm import IDMRun, train_idm
+
+    return _train_on_tokens(args, mesh, "IDM", IDMRun, train_idm)
 
 
 def _cmd_eval_world_model(args) -> int:

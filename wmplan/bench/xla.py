@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Callable
 from typing import Any
 
 import jax
@@ -84,20 +85,21 @@ def xla_flops(fn, *args, compiled: bool = False) -> dict[str, float | None]:
     """
     out: dict[str, float | None] = {"lowered": None, "lowered_dots": None, "compiled": None}
     lowered = jax.jit(fn).lower(*args)
-    try:
-        out["lowered"] = float(_first(lowered.cost_analysis())["flops"])
-    except Exception:  # optional on some backends / versions
-        pass
-    try:
-        out["lowered_dots"] = hlo_dot_flops(lowered.as_text(dialect="hlo"))
-    except Exception:  # no count: leave it None
-        pass
+    out["lowered"] = _or_none(lambda: float(_first(lowered.cost_analysis())["flops"]))
+    out["lowered_dots"] = _or_none(lambda: hlo_dot_flops(lowered.as_text(dialect="hlo")))
     if compiled:
-        try:
-            out["compiled"] = float(_first(lowered.compile().cost_analysis())["flops"])
-        except Exception:  # no count: leave it None
-            pass
+        cost = lambda: float(_first(lowered.compile().cost_analysis())["flops"])  # noqa: E731
+        out["compiled"] = _or_none(cost)
     return out
+
+
+def _or_none(count: Callable[[], float]) -> float | None:
+    """`count()`, or None where the backend or jax version gives no count (cost analysis is
+    optional, and its keys vary between backends)."""
+    try:
+        return count()
+    except Exception:  # noqa: BLE001 - any failure means "no count", recorded as None
+        return None
 
 
 def nav_iteration_fn(wm: Any):
