@@ -13,11 +13,9 @@ half-minute compile.
 """
 
 import dataclasses
-import json
 import os
 import sys
 import tempfile
-import time
 
 if "jax" in sys.modules:  # pragma: no cover - the device count must be set before import
     raise RuntimeError("_sharded_runs_worker must run in a fresh interpreter")
@@ -29,6 +27,7 @@ import numpy as np  # noqa: E402
 
 from tests.planning.test_agent import FAST, dot_agent  # noqa: E402
 from tests.planning.test_mpc import DotEnv  # noqa: E402
+from tests.train._workers import report_checks  # noqa: E402
 from wmplan.data import collect as collect_lib  # noqa: E402
 from wmplan.envs.base import ScriptedPolicy  # noqa: E402
 from wmplan.planning import AgentConfig, mpc  # noqa: E402
@@ -166,20 +165,13 @@ def check_collect(results, tmp):
 
 def main():
     assert jax.device_count() == 4, jax.devices()
-    results, times = {}, {}
+    results = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for name, fn in (
-            ("closed_loop", lambda: check_closed_loop(results)),
-            ("collect", lambda: check_collect(results, tmp)),
-        ):
-            t = time.perf_counter()
-            try:
-                fn()
-            except Exception as e:  # noqa: BLE001 - reported to the test, which fails on it
-                results[f"{name}_crashed"] = {"ok": False, "error": f"{type(e).__name__}: {e}"}
-            times[name] = round(time.perf_counter() - t, 2)
-    results["_times"] = times
-    print("RESULT " + json.dumps(results, default=str), flush=True)
+        checks = {
+            "closed_loop": lambda: check_closed_loop(results),
+            "collect": lambda: check_collect(results, tmp),
+        }
+        report_checks(checks, results)
 
 
 if __name__ == "__main__":

@@ -5,59 +5,34 @@ one device, so this script runs with `--xla_force_host_platform_device_count=4` 
 one JSON line `RESULT {check: {"ok": bool, ...}}` that the tests assert on.
 """
 
-import json
 import os
 import sys
 import tempfile
-import time
 
 if "jax" in sys.modules:  # pragma: no cover - the device count must be set before import
     raise RuntimeError("_sharding_worker must run in a fresh interpreter")
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 
-import flax.linen as nn  # noqa: E402
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
+# The multi-process test's model, data and loss. Hidden width 1024 makes the first kernel
+# [16, 1024] = 2**14 elements, exactly the default FSDP threshold: it is split (over its
+# 1024 axis), the rest ([1024, 1] kernel, biases, LayerNorm) stays replicated, so both rules
+# are exercised. The loss draws no randomness: with the rbg PRNG the bits drawn inside a
+# partitioned step may differ from the single-device ones.
+from tests.train._multiprocess_worker import _D, _model  # noqa: E402
+from tests.train._multiprocess_worker import global_batch as _batch  # noqa: E402
+from tests.train._multiprocess_worker import init as _init  # noqa: E402
+from tests.train._multiprocess_worker import loss as _loss  # noqa: E402
+from tests.train._workers import report_checks  # noqa: E402
 from wmplan.train import CheckpointManager, OptimConfig, TrainState, fit, train_step  # noqa: E402
 from wmplan.train import sharding as sh  # noqa: E402
 from wmplan.train.optim import make_optimizer  # noqa: E402
 
-# Hidden width 1024 makes the first kernel [16, 1024] = 2**14 elements, exactly the default
-# FSDP threshold: it is split (over its 1024 axis), the rest ([1024, 1] kernel, biases,
-# LayerNorm) stays replicated, so both rules are exercised.
-_B, _D, _W, _E, _T = 8, 16, 1024, 8, 5  # batch, input dim, hidden, episodes, episode length
+_E, _T = 8, 5  # episodes, episode length of the vmapped evaluation
 _ATOL, _RTOL = 1e-5, 1e-4
-
-
-class _MLP(nn.Module):
-    @nn.compact
-    def __call__(self, x):  # f32 [..., D] -> f32 [..., 1]
-        x = nn.LayerNorm()(nn.Dense(_W)(x))
-        return nn.Dense(1)(jnp.tanh(x))
-
-
-_model = _MLP()
-
-
-def _init(key):
-    return _model.init(key, jnp.zeros((1, _D)))["params"]
-
-
-def _batch(step):
-    rng = np.random.default_rng(100 + step)
-    x = rng.normal(size=(_B, _D)).astype(np.float32)
-    return {"x": x, "y": np.sin(x.sum(-1, keepdims=True)).astype(np.float32)}
-
-
-def _loss(params, batch, key):
-    # No randomness: with the rbg PRNG the bits drawn inside a partitioned step may differ
-    # from the single-device ones (threefry's partitionable mode would not).
-    del key
-    err = _model.apply({"params": params}, batch["x"]) - batch["y"]  # f32 [B, 1]
-    mse = jnp.mean(err**2)
-    return mse, {"mse": mse}
 
 
 def _maxdiff(a, b):
@@ -257,22 +232,15 @@ def check_helpers(results):
 
 def main():
     assert jax.device_count() == 4, jax.devices()
-    results, times = {}, {}
+    results = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for name, fn in (
-            ("helpers", lambda: check_helpers(results)),
-            ("steps", lambda: check_steps(results)),
-            ("fit", lambda: check_fit_and_checkpoints(results, tmp)),
-            ("vmap", lambda: check_vmapped_eval(results)),
-        ):
-            t = time.perf_counter()
-            try:
-                fn()
-            except Exception as e:  # noqa: BLE001 - reported to the test, which fails on it
-                results[f"{name}_crashed"] = {"ok": False, "error": f"{type(e).__name__}: {e}"}
-            times[name] = round(time.perf_counter() - t, 2)
-    results["_times"] = times
-    print("RESULT " + json.dumps(results, default=str), flush=True)
+        checks = {
+            "helpers": lambda: check_helpers(results),
+            "steps": lambda: check_steps(results),
+            "fit": lambda: check_fit_and_checkpoints(results, tmp),
+            "vmap": lambda: check_vmapped_eval(results),
+        }
+        report_checks(checks, results)
 
 
 if __name__ == "__main__":

@@ -6,46 +6,19 @@ on its report. Argument checks that need no devices run in-process.
 """
 
 import json
-import os
 import pathlib
-import subprocess
-import sys
 
 import pytest
 
 from tests.planning.test_agent import dot_agent
 from tests.planning.test_mpc import DotEnv
 from tests.train._once import once
+from tests.train._workers import run_worker
 from wmplan.data import collect as collect_lib
 from wmplan.planning import AgentConfig, mpc
 from wmplan.train import sharding as sh
 
-_ROOT = pathlib.Path(__file__).resolve().parents[2]
 _WORKER = pathlib.Path(__file__).with_name("_sharded_runs_worker.py")
-
-
-def run_worker(worker: pathlib.Path, devices: int, **env_overrides) -> dict:
-    """Runs `worker` with `devices` host devices; its `RESULT {...}` line as a dict."""
-    env = dict(os.environ)
-    flags = [
-        f
-        for f in env.get("XLA_FLAGS", "").split()  # keep conftest's flags, set the device count
-        if not f.startswith("--xla_force_host_platform_device_count")
-    ]
-    env.update(
-        XLA_FLAGS=" ".join([*flags, f"--xla_force_host_platform_device_count={devices}"]),
-        JAX_PLATFORMS="cpu",
-        PYTHONPATH=os.pathsep.join(p for p in (str(_ROOT), env.get("PYTHONPATH")) if p),
-        **env_overrides,
-    )
-    for name in ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID"):
-        env.pop(name, None)
-    proc = subprocess.run(
-        [sys.executable, str(worker)], env=env, capture_output=True, text=True, timeout=300
-    )
-    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
-    assert proc.returncode == 0 and lines, f"worker failed:\n{proc.stdout}\n{proc.stderr[-4000:]}"
-    return json.loads(lines[-1][len("RESULT ") :])
 
 
 @pytest.fixture(scope="module")

@@ -6,44 +6,21 @@ interpreter with `--xla_force_host_platform_device_count=4` and reports JSON; th
 assert on its report. Single-process helpers are tested in-process.
 """
 
-import json
-import os
 import pathlib
-import subprocess
-import sys
 
 import jax
 import numpy as np
 import pytest
 
+from tests.train._workers import run_worker
 from wmplan.train import sharding as sh
 
-_ROOT = pathlib.Path(__file__).resolve().parents[2]
 _WORKER = pathlib.Path(__file__).with_name("_sharding_worker.py")
 
 
 @pytest.fixture(scope="module")
 def report():
-    env = dict(os.environ)
-    flags = [
-        f
-        for f in env.get("XLA_FLAGS", "").split()  # keep conftest's flags, set the device count
-        if not f.startswith("--xla_force_host_platform_device_count")
-    ]
-    env.update(
-        XLA_FLAGS=" ".join([*flags, "--xla_force_host_platform_device_count=4"]),
-        JAX_PLATFORMS="cpu",
-        JAX_DEFAULT_PRNG_IMPL="rbg",
-        PYTHONPATH=os.pathsep.join(p for p in (str(_ROOT), env.get("PYTHONPATH")) if p),
-    )
-    for name in ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID"):
-        env.pop(name, None)
-    proc = subprocess.run(
-        [sys.executable, str(_WORKER)], env=env, capture_output=True, text=True, timeout=300
-    )
-    lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
-    assert proc.returncode == 0 and lines, f"worker failed:\n{proc.stdout}\n{proc.stderr[-4000:]}"
-    return json.loads(lines[-1][len("RESULT ") :])
+    return run_worker(_WORKER, 4, JAX_DEFAULT_PRNG_IMPL="rbg")
 
 
 def _check(report, name):
