@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from wmplan.envs import push, registry
+from wmplan.envs import push, push_policy, registry
 
 _B, _SIZE = 4, 16
 
@@ -151,7 +151,7 @@ def test_bad_actions(env, fns):
 
 
 def test_exploration_policy_pushes_the_block(env, fns):
-    policy = push.PushExploration(env, p_push=1.0)
+    policy = push_policy.PushExploration(env, p_push=1.0)
     state = fns["reset"](jax.random.split(jax.random.key(5), _B))
     ps = jax.vmap(policy.init)(jax.random.split(jax.random.key(6), _B), state)
     act = jax.jit(jax.vmap(policy.act))

@@ -38,221 +38,30 @@ V = 64,000 our untied input embedding and output head add 2 x 65.5M to the 201M 
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import numbers
 from typing import Any
 
-import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from wmplan.nn.layers import AdaLNModulation, TransformerBlock, modulate
 from wmplan.world_models import maskgit
 
-PRESETS = ("tiny", "small", "paper")
-_DTYPES = ("float32", "bfloat16")
-_init = nn.initializers.normal(stddev=0.02)
-
-# Token types of the interleaved sequence (rows of the type embedding).
-CONTEXT, ACTION, FUTURE = 0, 1, 2
-
-
-@dataclasses.dataclass(frozen=True)
-class ManipConfig:
-    """Hyperparameters of the block-causal manipulation world model (Tab. 6 for `paper`).
-
-    Attributes:
-      num_tokens: N tokens per frame (CompACT: 8 or 16).
-      vocab_size: V token ids per position (CompACT's FSQ (8, 8, 8, 5, 5, 5): 64,000); the
-        mask id is V.
-      context: tau context frames (paper 2).
-      horizon: H, the most future frames predicted in one pass; the trained maximum (paper 14).
-      action_dim: A (the `push` env: 2; `manipulator`: 5; RoboNet: 5).
-      depth, dim, mlp_dim, heads: transformer blocks, width, MLP width, attention heads.
-      decode_steps: MaskGIT steps of `predict` per window of up to H frames (paper 100).
-      mask_method: MaskGIT schedule for training ratios and decoding.
-      mask_per_frame: draw one training mask ratio per future frame (True) rather than one per
-        example over all H N future tokens (see `ManipWorldModel.loss`).
-      temperature, choice_temperature: sampling defaults of `predict` (traced).
-      dtype: compute dtype of the transformer ("float32" | "bfloat16"); logits are float32.
-    """
-
-    num_tokens: int = 16
-    vocab_size: int = 64_000
-    context: int = 2
-    horizon: int = 14
-    action_dim: int = 2
-    depth: int = 6
-    dim: int = 384
-    mlp_dim: int = 1536
-    heads: int = 6
-    decode_steps: int = 32
-    mask_method: str = "cosine"
-    mask_per_frame: bool = True
-    temperature: float = 1.0
-    choice_temperature: float = 4.5
-    dtype: str = "float32"
-
-    def __post_init__(self):
-        ints = (
-            "num_tokens", "vocab_size", "context", "horizon", "action_dim", "depth", "dim",
-            "mlp_dim", "heads", "decode_steps",
-        )  # fmt: skip
-        for name in ints:
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, numbers.Integral) or value < 1:
-                raise ValueError(f"ManipConfig.{name} must be a positive int; got {value!r}")
-        if self.dim % self.heads:
-            raise ValueError(
-                f"ManipConfig.dim={self.dim} must be divisible by ManipConfig.heads={self.heads}"
-            )
-        if self.mask_method not in maskgit.SCHEDULES:
-            raise ValueError(
-                f"ManipConfig.mask_method must be one of {maskgit.SCHEDULES}; "
-                f"got {self.mask_method!r}"
-            )
-        if not isinstance(self.mask_per_frame, bool):
-            raise ValueError(
-                f"ManipConfig.mask_per_frame must be a bool; got {self.mask_per_frame!r}"
-            )
-        for name in ("temperature", "choice_temperature"):
-            value = getattr(self, name)
-            if not isinstance(value, numbers.Real) or not value >= 0:
-                raise ValueError(f"ManipConfig.{name} must be a real >= 0; got {value!r}")
-        if self.dtype not in _DTYPES:
-            raise ValueError(f"ManipConfig.dtype must be one of {_DTYPES}; got {self.dtype!r}")
-
-
-def preset(name: str) -> ManipConfig:
-    """`tiny` (CPU tests: depth 2, width 64, H 4, N 8 like the tiny CompACT), `small` (one GPU,
-    minutes: depth 6, width 384, H 14, N 16), `paper` (Tab. 6: depth 16, width 1024, MLP 4096,
-    16 heads, H 14, 100 decoding steps). All use V = 64,000 and A = 2 (`push`); match them to
-    the tokenizer and env with `dataclasses.replace`."""
-    if name == "tiny":
-        return ManipConfig(
-            num_tokens=8, horizon=4, depth=2, dim=64, mlp_dim=128, heads=4, decode_steps=4
-        )
-    if name == "small":
-        return ManipConfig(depth=6, dim=384, mlp_dim=1536, heads=6, decode_steps=32)
-    if name == "paper":
-        return ManipConfig(depth=16, dim=1024, mlp_dim=4096, heads=16, decode_steps=100)
-    raise ValueError(f"unknown manipulation world model preset {name!r}; expected one of {PRESETS}")
-
-
-# -- sequence layout ---------------------------------------------------------------------------
-
-
-def sequence_length(context: int, horizon: int, num_tokens: int) -> int:
-    """L = tau N + H (N + 1): context frames, then one action token + N tokens per frame."""
-    return context * num_tokens + horizon * (num_tokens + 1)
-
-
-def _levels(context: int, horizon: int, num_tokens: int) -> np.ndarray:
-    """Causal level of each position, int [L]: context 0, action a_{t+i-1} 2i - 1, frame
-    t+i 2i (i = 1..H). A query may attend to a key iff level(key) <= level(query)."""
-    frame = np.repeat(2 * np.arange(1, horizon + 1), num_tokens + 1)  # [H (N + 1)]
-    frame[:: num_tokens + 1] -= 1  # the action token leading each frame block
-    return np.concatenate([np.zeros(context * num_tokens, np.int64), frame])
-
-
-def block_causal_mask(context: int, horizon: int, num_tokens: int) -> np.ndarray:
-    """Block-causal attention mask of the interleaved sequence (CompACT Sec. G.2, Fig. 5).
-
-    Args:
-      context: tau context frames.
-      horizon: H future frames.
-      num_tokens: N tokens per frame.
-
-    Returns:
-      bool [L, L], L = `sequence_length(context, horizon, num_tokens)`; True where query row
-      may attend to key column: context tokens see the context; action a_{t+i-1} sees the
-      context, frames < t+i, actions up to itself; frame t+i sees everything up to and
-      including its own frame (so also a_{t+i-1}). The mask for h < H is the top-left
-      [L_h, L_h] block of the mask for H.
-    """
-    level = _levels(context, horizon, num_tokens)
-    return level[None, :] <= level[:, None]
-
-
-def _position_ids(context: int, horizon: int, num_tokens: int) -> tuple[np.ndarray, ...]:
-    """(frame index, token index, type) of each position, int32 [L] each.
-
-    Frames are numbered 0..tau-1 (context) and tau..tau+H-1 (future); an action token takes the
-    index of the frame it predicts and token index N.
-    """
-    n = num_tokens
-    ctx_frame = np.repeat(np.arange(context), n)
-    ctx_token = np.tile(np.arange(n), context)
-    fut_frame = np.repeat(context + np.arange(horizon), n + 1)
-    fut_token = np.tile(np.concatenate([[n], np.arange(n)]), horizon)
-    fut_type = np.tile(np.array([ACTION] + [FUTURE] * n), horizon)
-    frame = np.concatenate([ctx_frame, fut_frame])
-    token = np.concatenate([ctx_token, fut_token])
-    kind = np.concatenate([np.full(context * n, CONTEXT), fut_type])
-    return tuple(a.astype(np.int32) for a in (frame, token, kind))
-
-
-# -- module ------------------------------------------------------------------------------------
-
-
-class BlockCausalTransformer(nn.Module):
-    """(context i32 [B, tau, N], actions f32 [B, h, A], future i32 [B, h, N]) -> logits
-    f32 [B, h, N, V] for any 1 <= h <= max_horizon (the sequence, mask and position ids are
-    built for h, a prefix of the max_horizon layout)."""
-
-    num_tokens: int
-    vocab_size: int
-    context: int
-    max_horizon: int
-    dim: int
-    depth: int
-    num_heads: int
-    mlp_dim: int
-    dtype: Any = jnp.float32
-
-    @nn.compact
-    def __call__(self, context: jax.Array, actions: jax.Array, future: jax.Array) -> jax.Array:
-        b, h, n = future.shape
-        tau, c = self.context, self.dim
-        embed = nn.Embed(
-            self.vocab_size + 1, c, embedding_init=_init, dtype=self.dtype, name="token_embed"
-        )
-        ctx = embed(context.reshape(b, tau * n))  # [B, tau N, C]
-        act = nn.Dense(c, dtype=self.dtype, name="action_embed")(actions.astype(self.dtype))
-        fut = embed(future)  # [B, h, N, C]
-        blocks = jnp.concatenate([act[:, :, None], fut], axis=2)  # [B, h, N + 1, C]
-        x = jnp.concatenate([ctx, blocks.reshape(b, h * (n + 1), c)], axis=1)  # [B, L, C]
-
-        frame_ids, token_ids, type_ids = _position_ids(tau, h, n)  # static int32 [L]
-        tables = {
-            "frame_pos": tau + self.max_horizon,
-            "token_pos": n + 1,
-            "type_embed": 3,
-        }
-        for (name, rows), ids in zip(tables.items(), (frame_ids, token_ids, type_ids), strict=True):
-            table = self.param(name, _init, (rows, c), jnp.float32)
-            x = x + table[ids].astype(self.dtype)[None]
-
-        mask = jnp.asarray(block_causal_mask(tau, h, n))  # bool [L, L]
-        for i in range(self.depth):
-            x = TransformerBlock(self.num_heads, self.mlp_dim, dtype=self.dtype, name=f"block_{i}")(
-                x, mask
-            )
-        x = nn.LayerNorm(dtype=self.dtype, name="norm_out")(x)
-
-        body = x[:, tau * n :].reshape(b * h, n + 1, c)
-        cond, feats = body[:, 0], body[:, 1:]  # [B h, C] action outputs, [B h, N, C] frames
-        shift, scale = AdaLNModulation(2, c, self.dtype, name="head_mod")(cond)
-        feats = nn.LayerNorm(use_scale=False, use_bias=False, dtype=self.dtype, name="head_norm")(
-            feats
-        )
-        logits = nn.Dense(self.vocab_size, dtype=self.dtype, name="head")(
-            modulate(feats, shift, scale)
-        )
-        return logits.reshape(b, h, n, self.vocab_size).astype(jnp.float32)
-
+# The config and the network live in manip_config.py and manip_net.py; their names are
+# re-exported here so `from wmplan.world_models.manip import ...` and `manip.X` keep working.
+from wmplan.world_models.manip_config import _DTYPES as _DTYPES
+from wmplan.world_models.manip_config import PRESETS as PRESETS
+from wmplan.world_models.manip_config import ManipConfig
+from wmplan.world_models.manip_config import preset as preset
+from wmplan.world_models.manip_net import ACTION as ACTION
+from wmplan.world_models.manip_net import CONTEXT as CONTEXT
+from wmplan.world_models.manip_net import FUTURE as FUTURE
+from wmplan.world_models.manip_net import BlockCausalTransformer
+from wmplan.world_models.manip_net import _init as _init
+from wmplan.world_models.manip_net import _levels as _levels
+from wmplan.world_models.manip_net import _position_ids as _position_ids
+from wmplan.world_models.manip_net import block_causal_mask as block_causal_mask
+from wmplan.world_models.manip_net import sequence_length as sequence_length
 
 # -- validation --------------------------------------------------------------------------------
 

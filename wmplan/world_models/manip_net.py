@@ -1,0 +1,137 @@
+"""The Flax network of the manipulation world model: `BlockCausalTransformer` and the layout
+of its interleaved sequence [context, a, M(z), a, M(z), ...]: `sequence_length`, the causal
+level of each position (`_levels`), `block_causal_mask` and the frame / token / type ids
+(`_position_ids`, token types `CONTEXT`, `ACTION`, `FUTURE`).
+
+The architecture is described in wmplan/world_models/manip.py's docstring; `ManipWorldModel`
+there wraps this network and re-exports these names.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from wmplan.nn.layers import AdaLNModulation, TransformerBlock, modulate
+
+_init = nn.initializers.normal(stddev=0.02)
+
+# Token types of the interleaved sequence (rows of the type embedding).
+CONTEXT, ACTION, FUTURE = 0, 1, 2
+
+
+# -- sequence layout ---------------------------------------------------------------------------
+
+
+def sequence_length(context: int, horizon: int, num_tokens: int) -> int:
+    """L = tau N + H (N + 1): context frames, then one action token + N tokens per frame."""
+    return context * num_tokens + horizon * (num_tokens + 1)
+
+
+def _levels(context: int, horizon: int, num_tokens: int) -> np.ndarray:
+    """Causal level of each position, int [L]: context 0, action a_{t+i-1} 2i - 1, frame
+    t+i 2i (i = 1..H). A query may attend to a key iff level(key) <= level(query)."""
+    frame = np.repeat(2 * np.arange(1, horizon + 1), num_tokens + 1)  # [H (N + 1)]
+    frame[:: num_tokens + 1] -= 1  # the action token leading each frame block
+    return np.concatenate([np.zeros(context * num_tokens, np.int64), frame])
+
+
+def block_causal_mask(context: int, horizon: int, num_tokens: int) -> np.ndarray:
+    """Block-causal attention mask of the interleaved sequence (CompACT Sec. G.2, Fig. 5).
+
+    Args:
+      context: tau context frames.
+      horizon: H future frames.
+      num_tokens: N tokens per frame.
+
+    Returns:
+      bool [L, L], L = `sequence_length(context, horizon, num_tokens)`; True where query row
+      may attend to key column: context tokens see the context; action a_{t+i-1} sees the
+      context, frames < t+i, actions up to itself; frame t+i sees everything up to and
+      including its own frame (so also a_{t+i-1}). The mask for h < H is the top-left
+      [L_h, L_h] block of the mask for H.
+    """
+    level = _levels(context, horizon, num_tokens)
+    return level[None, :] <= level[:, None]
+
+
+def _position_ids(context: int, horizon: int, num_tokens: int) -> tuple[np.ndarray, ...]:
+    """(frame index, token index, type) of each position, int32 [L] each.
+
+    Frames are numbered 0..tau-1 (context) and tau..tau+H-1 (future); an action token takes the
+    index of the frame it predicts and token index N.
+    """
+    n = num_tokens
+    ctx_frame = np.repeat(np.arange(context), n)
+    ctx_token = np.tile(np.arange(n), context)
+    fut_frame = np.repeat(context + np.arange(horizon), n + 1)
+    fut_token = np.tile(np.concatenate([[n], np.arange(n)]), horizon)
+    fut_type = np.tile(np.array([ACTION] + [FUTURE] * n), horizon)
+    frame = np.concatenate([ctx_frame, fut_frame])
+    token = np.concatenate([ctx_token, fut_token])
+    kind = np.concatenate([np.full(context * n, CONTEXT), fut_type])
+    return tuple(a.astype(np.int32) for a in (frame, token, kind))
+
+
+# -- module ------------------------------------------------------------------------------------
+
+
+class BlockCausalTransformer(nn.Module):
+    """(context i32 [B, tau, N], actions f32 [B, h, A], future i32 [B, h, N]) -> logits
+    f32 [B, h, N, V] for any 1 <= h <= max_horizon (the sequence, mask and position ids are
+    built for h, a prefix of the max_horizon layout)."""
+
+    num_tokens: int
+    vocab_size: int
+    context: int
+    max_horizon: int
+    dim: int
+    depth: int
+    num_heads: int
+    mlp_dim: int
+    dtype: Any = jnp.float32
+
+    @nn.compact
+    def __call__(self, context: jax.Array, actions: jax.Array, future: jax.Array) -> jax.Array:
+        b, h, n = future.shape
+        tau, c = self.context, self.dim
+        embed = nn.Embed(
+            self.vocab_size + 1, c, embedding_init=_init, dtype=self.dtype, name="token_embed"
+        )
+        ctx = embed(context.reshape(b, tau * n))  # [B, tau N, C]
+        act = nn.Dense(c, dtype=self.dtype, name="action_embed")(actions.astype(self.dtype))
+        fut = embed(future)  # [B, h, N, C]
+        blocks = jnp.concatenate([act[:, :, None], fut], axis=2)  # [B, h, N + 1, C]
+        x = jnp.concatenate([ctx, blocks.reshape(b, h * (n + 1), c)], axis=1)  # [B, L, C]
+
+        frame_ids, token_ids, type_ids = _position_ids(tau, h, n)  # static int32 [L]
+        tables = {
+            "frame_pos": tau + self.max_horizon,
+            "token_pos": n + 1,
+            "type_embed": 3,
+        }
+        for (name, rows), ids in zip(tables.items(), (frame_ids, token_ids, type_ids), strict=True):
+            table = self.param(name, _init, (rows, c), jnp.float32)
+            x = x + table[ids].astype(self.dtype)[None]
+
+        mask = jnp.asarray(block_causal_mask(tau, h, n))  # bool [L, L]
+        for i in range(self.depth):
+            x = TransformerBlock(self.num_heads, self.mlp_dim, dtype=self.dtype, name=f"block_{i}")(
+                x, mask
+            )
+        x = nn.LayerNorm(dtype=self.dtype, name="norm_out")(x)
+
+        body = x[:, tau * n :].reshape(b * h, n + 1, c)
+        cond, feats = body[:, 0], body[:, 1:]  # [B h, C] action outputs, [B h, N, C] frames
+        shift, scale = AdaLNModulation(2, c, self.dtype, name="head_mod")(cond)
+        feats = nn.LayerNorm(use_scale=False, use_bias=False, dtype=self.dtype, name="head_norm")(
+            feats
+        )
+        logits = nn.Dense(self.vocab_size, dtype=self.dtype, name="head")(
+            modulate(feats, shift, scale)
+        )
+        return logits.reshape(b, h, n, self.vocab_size).astype(jnp.float32)
