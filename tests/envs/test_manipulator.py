@@ -6,7 +6,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from wmplan.envs import manipulator, registry
+from wmplan.envs import manipulator, manipulator_policy, registry
 
 _B, _SIZE = 8, 16
 
@@ -149,7 +149,7 @@ def test_bad_actions(env, fns):
 
 
 def test_exploration_policy_reaches_toward_the_ball(env, fns):
-    policy = manipulator.ManipulatorExploration(env, p_reach=1.0, noise=0.0)
+    policy = manipulator_policy.ManipulatorExploration(env, p_reach=1.0, noise=0.0)
     state = fns["reset"](jax.random.split(jax.random.key(6), _B))
     ps = jax.vmap(policy.init)(jax.random.split(jax.random.key(7), _B), state)
     act = jax.jit(jax.vmap(policy.act))

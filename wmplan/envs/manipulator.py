@@ -11,7 +11,7 @@ orthographic side view of the 1.1 m tall arena).
 Changes to the physics, all for MJX speed, measured against the original (timestep 0.001,
 elliptic cone, 100 Newton iterations, every geom colliding) with MuJoCo's C engine (24
 episodes x 200 steps of smooth random control) and with MJX (16 episodes x 100 steps of the
-exploration policy below, which grasps and flings the ball):
+exploration policy, which grasps and flings the ball):
 * Contacts are an explicit list of 37 `<pair>`s instead of all-pairs filtering (133 pairs,
   173 contact slots, 527 constraint rows in MJX; now 45 slots): ball against floor, walls,
   arm and hand; the lower arm and hand against the floor; the fingertips against the side
@@ -30,6 +30,10 @@ exploration policy below, which grasps and flings the ball):
   frame. Colours are set on the geoms (the renderer draws no textures), the ball gets its own
   colour so that it stands out at 64 x 64, and a visual-only slab marks the floor (seen
   edge-on by the camera, the floor plane is invisible).
+
+The scripted exploration policy, `ManipulatorExploration`, is in
+wmplan/envs/manipulator_policy.py (it imports `ManipulatorEnv` and `reach_angles` from here;
+`ManipulatorEnv.exploration_policy` imports it on first use).
 """
 
 from __future__ import annotations
@@ -381,6 +385,8 @@ class ManipulatorEnv(MjxEnv):
         }
 
     def exploration_policy(self) -> ScriptedPolicy:
+        from wmplan.envs.manipulator_policy import ManipulatorExploration  # imports this module
+
         return ManipulatorExploration(self)
 
 
@@ -399,65 +405,3 @@ def reach_angles(point: jax.Array, link2: float = _LINK2_PINCH) -> jax.Array:
     bend = jnp.pi - jnp.arccos(jnp.clip(cos_b, -1.0, 1.0))
     root = wrap_angle(phi + alpha - jnp.pi / 2)
     return jnp.array([root, -bend])
-
-
-class ManipulatorExploration(ScriptedPolicy):
-    """Scripted exploration for `manipulator` data collection.
-
-    Per episode one of two behaviours (the second with probability `p_reach`):
-    * smooth random control: an Ornstein-Uhlenbeck process on the 5 ctrls, which sweeps the
-      arm through its workspace and knocks the ball about;
-    * reach-grasp-bring: a proportional controller (gains from the motor gears and joint
-      damping, see `__init__`) drives root and elbow to the closed-form 2-link reach angles
-      (`reach_angles`) for a point above the ball, then onto it, closes the hand when the
-      pinch site is within 3 cm, and then carries the ball toward the target; shoulder and
-      wrist are held near straight. OU noise is added throughout. This is the behaviour a
-      bring-ball planner asks the world model about (arm moving with the ball in hand), which
-      random control alone almost never produces; it needs no Jacobian.
-    """
-
-    def __init__(self, env: ManipulatorEnv, p_reach: float = 0.5, noise: float = 0.3):
-        self.env = env
-        self.p_reach = p_reach
-        self.noise = noise
-        # The arm joints are damping-dominated: under ctrl u a joint turns at about
-        # gear * u / damping rad/s. Half the deadbeat gain for one control period closes
-        # half the angle error per step, without the overshoot a PD on this slow loop has.
-        m = env.mj_model
-        gear = m.actuator_gear[:4, 0]
-        damping = m.dof_damping[env._arm_dof[:4]]
-        self._gain = (0.5 * damping / (gear * env.dt)).astype(np.float32)
-
-    def init(self, key, state):
-        return {
-            "reach_mode": jax.random.bernoulli(key, self.p_reach),  # bool []
-            "ou": jnp.zeros(5),  # f32 [5] OU state
-            "grasped": jnp.int32(0),  # i32 []: steps the hand has been closed near the ball
-        }
-
-    def act(self, key, state, ps):
-        env = self.env
-        k_ou, _ = jax.random.split(key)
-        ou = ps["ou"] - 0.15 * ps["ou"] + 0.4 * jax.random.normal(k_ou, (5,))
-        ou = jnp.clip(ou, -1.0, 1.0)
-
-        data = state.pipeline_state
-        q = data.qpos[env._arm_qpos[:4]]
-        ball = env.ball_pos(data)
-        near = state.metrics["hand_ball_dist"] < 0.03
-        grasped = jnp.where(near, ps["grasped"] + 1, 0)
-        holding = grasped >= 3
-        above = ball + jnp.array([0.0, 0.08])
-        aim = jnp.where(state.metrics["hand_ball_dist"] < 0.1, ball, above)
-        aim = jnp.where(holding, state.info["goal"], aim)
-        root, elbow = reach_angles(aim)
-        target = jnp.array([root, 0.0, elbow, 0.0])
-        err = target - q
-        err = err.at[0].set(wrap_angle(err[0]))  # only the root turns freely; the rest hit limits
-        ctrl = jnp.clip(jnp.asarray(self._gain) * err, -1.0, 1.0)
-        grasp = jnp.where(near, 1.0, -1.0)
-        reach = jnp.concatenate([ctrl, grasp[None]]) + self.noise * ou
-
-        action = jnp.where(ps["reach_mode"], reach, ou)
-        action = jnp.clip(action, env.action_low, env.action_high)
-        return action, {**ps, "ou": ou, "grasped": grasped}

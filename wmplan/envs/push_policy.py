@@ -3,7 +3,7 @@ smooth random motion, or pushes from a chosen face of the block, reached by a ro
 and its block-frame geometry (face normals / tangents, the corner routes, `_segment_hits_box`).
 
 The task itself (`PushEnv`, `PushConfig`, the block geometry) is in wmplan/envs/push.py, whose
-`PushEnv.exploration_policy()` returns this policy and which re-exports `PushExploration`.
+`PushEnv.exploration_policy()` returns this policy.
 """
 
 from __future__ import annotations
