@@ -134,7 +134,8 @@ def test_manip_run_trains_with_overrides(manip_run, manip_loaded):
     assert config["data"]["windows"] == EPISODES * (FRAMES - 4)  # tau 2 + H 3 = 5 frames
     wm, _, _, _ = manip_loaded
     assert (wm.horizon, wm.context, wm.num_tokens, wm.vocab_size) == (3, 2, 64, 1000)
-    assert wm.action_dim == ACTION_DIM and not hasattr(wm.config, "levels")
+    # The FSQ levels come from the tokenizer, as for nav (the factorised head needs them).
+    assert wm.action_dim == ACTION_DIM and wm.config.levels == (8, 5, 5, 5)
 
 
 def test_pause_and_resume_equals_an_uninterrupted_run(tiny, manip_loaded, tmp_path):

@@ -25,7 +25,9 @@ latest checkpoint, an evaluation whose settings did not change is not redone):
         --video-windows 4 --batch-size 4 --fast-compile --out runs/manip_tiny
 
 `--deadline S` skips any stage that would start after S seconds of wall time (what is done
-stays on disk and a rerun continues). Results: `<out>/wm_eval/`, `<out>/manip_<tokenizer>/`
+stays on disk and a rerun continues). `--wm-head factorized` trains the world models with one
+softmax per FSQ channel instead of the V-way head (as the nav quickstart does; much cheaper on
+a CPU at V = 64,000). Results: `<out>/wm_eval/`, `<out>/manip_<tokenizer>/`
 (manipulation.json, closed_loop.png), `<out>/video/` (video_prediction.json / .png), and the
 tables in `<out>/table.md`.
 """
@@ -54,6 +56,9 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--wm-horizon", type=int, default=None, help="trained WM horizon H")
     p.add_argument("--wm-decode-steps", type=int, default=None,
                    help="MaskGIT steps of a WM rollout (planning cost scales with it)")  # fmt: skip
+    p.add_argument("--wm-head", default=None, choices=["full", "factorized"],
+                   help="WM output head (default: full, the V-way softmax); factorized: one "
+                        "softmax per FSQ channel, far cheaper on a CPU")  # fmt: skip
     p.add_argument("--image-size", type=int, default=None, help="default: the preset's")
     p.add_argument("--episodes", type=int, default=512)
     p.add_argument("--steps-per-episode", type=int, default=48)
@@ -250,7 +255,11 @@ def main(argv: list[str] | None = None) -> int:
 
     wm_overrides = tuple(
         (field, value)
-        for field, value in (("horizon", args.wm_horizon), ("decode_steps", args.wm_decode_steps))
+        for field, value in (
+            ("horizon", args.wm_horizon),
+            ("decode_steps", args.wm_decode_steps),
+            ("head", args.wm_head),
+        )
         if value is not None
     )
     wm_runs: dict[str, str] = {}

@@ -20,6 +20,13 @@ normalised token features, then a linear layer to V logits), so all H frames are
 parallel, and the logits of frame t+i depend only on the context, a_t..a_{t+i-1} and frames
 t+1..t+i.
 
+Output head (`ManipConfig.head`, as for the nav world model; `fsq_head.OutputHead`): "full"
+(default, the paper's) is the linear layer to V logits; "factorized" is a linear layer to
+sum(levels) logits, one softmax per FSQ channel, log p(token) = sum_d log p_d(digit_d) (39
+outputs instead of 64,000 for CompACT's (8, 8, 8, 5, 5, 5): the 64,000-way head dominates the
+compute of the compact sizes on a CPU). Training, decoding and the block-causal structure are
+the same for both; only the head's layer, loss and sampler differ.
+
 Because the layout puts everything a frame may see before the next action token, the sequence
 for horizon h is a prefix of the one for horizon H (and the mask for h the top-left block of
 the mask for H): the model runs at any 1 <= h <= `horizon` with the same weights and gives, for
@@ -46,10 +53,12 @@ import jax
 import jax.numpy as jnp
 
 from wmplan.world_models import maskgit
+from wmplan.world_models.fsq_head import OutputHead
 
 # The config and the network live in manip_config.py and manip_net.py; their names are
 # re-exported here so `from wmplan.world_models.manip import ...` and `manip.X` keep working.
 from wmplan.world_models.manip_config import _DTYPES as _DTYPES
+from wmplan.world_models.manip_config import HEADS as HEADS
 from wmplan.world_models.manip_config import PRESETS as PRESETS
 from wmplan.world_models.manip_config import ManipConfig
 from wmplan.world_models.manip_config import preset as preset
@@ -89,11 +98,18 @@ class ManipWorldModel:
         future = predict(params, context, actions, key)                       # i32 [B, H, N]
 
     Shapes: B batch, tau = `context`, N = `num_tokens`, H future frames, A = `action_dim`,
-    V = `vocab_size`. No method jits; callers do.
+    V = `vocab_size`, D = len(levels), Lmax = max(levels). No method jits; callers do.
+
+    `logits` returns f32 [B, H, N, V] for the "full" head; for the "factorized" head, the
+    per-channel logits f32 [B, H, N, D, Lmax] (channel d's levels in [..., d, :L_d], padding
+    at -1e9); `log_probs` turns either into joint log-probabilities f32 [..., V] and
+    `token_log_prob` gives the log-probability of given tokens without materialising V.
     """
 
     def __init__(self, config: ManipConfig):
         self.config = config
+        # The head-dependent pieces (tables, log-probs, loss, sampler): fsq_head.OutputHead.
+        self.output_head = OutputHead(config.head, config.levels, config.vocab_size)
         self.net = BlockCausalTransformer(
             num_tokens=config.num_tokens,
             vocab_size=config.vocab_size,
@@ -104,6 +120,7 @@ class ManipWorldModel:
             num_heads=config.heads,
             mlp_dim=config.mlp_dim,
             dtype=jnp.dtype(config.dtype),
+            out_dim=self.output_head.out_dim,
         )
 
     # -- static facts --------------------------------------------------------------------
@@ -136,6 +153,11 @@ class ManipWorldModel:
     def action_dim(self) -> int:
         """A action channels."""
         return self.config.action_dim
+
+    @property
+    def factorized(self) -> bool:
+        """Whether the output head is the factorised per-FSQ-channel one."""
+        return self.output_head.factorized
 
     # -- validation ------------------------------------------------------------------------
     def _context(self, name: str, x: Any) -> jax.Array:
@@ -197,13 +219,23 @@ class ManipWorldModel:
           future_tokens: int [B, H, N] z_{t+1..t+H}, `mask_id` where unknown.
 
         Returns:
-          f32 [B, H, N, V]; frame i's logits depend only on the context, actions[:, :i+1] and
+          "full" head: f32 [B, H, N, V]; "factorized": per-channel f32 [B, H, N, D, Lmax].
+          Frame i's logits depend only on the context, actions[:, :i+1] and
           future_tokens[:, :i+1].
         """
         context = self._context("context", context)
         actions = self._actions("actions", actions, context.shape[0], self.horizon)
         future = self._future("future_tokens", future_tokens, actions, self.vocab_size + 1)
-        return self.net.apply({"params": params}, context, actions, future)
+        return self.output_head.logits(self.net.apply({"params": params}, context, actions, future))
+
+    def log_probs(self, logits: jax.Array) -> jax.Array:
+        """Joint log-probabilities f32 [..., V] from `logits` of either head (materialises V
+        per token: for small V, tests and analysis)."""
+        return self.output_head.log_probs(logits)
+
+    def token_log_prob(self, logits: jax.Array, tokens: jax.Array) -> jax.Array:
+        """log p(tokens) f32 [...] from `logits` of either head and tokens int [...] in [0, V)."""
+        return self.output_head.token_log_prob(logits, tokens)
 
     def loss(
         self, params: dict[str, Any], batch: dict[str, jax.Array], key: jax.Array
@@ -227,7 +259,9 @@ class ManipWorldModel:
           key: PRNG key (ratios and masks).
 
         Returns:
-          (loss f32 [], metrics {"loss", "accuracy" (masked future tokens), "mask_ratio"}).
+          (loss f32 [], metrics {"loss" (nats per masked future token), "accuracy" (masked
+          future tokens whose argmax is right; all channels right for the factorised head),
+          "mask_ratio"}).
         """
         for field in ("context", "actions", "future"):
             if field not in batch:
@@ -249,8 +283,10 @@ class ManipWorldModel:
             ratio = maskgit.sample_mask_ratio(k_ratio, (b,), method)  # f32 [B]
             mask = maskgit.random_mask(k_mask, (b, h * n), ratio).reshape(b, h, n)
         inputs = maskgit.apply_mask(future, mask, self.mask_id)
-        logits = self.net.apply({"params": params}, context, actions, inputs)
-        loss, accuracy = maskgit.masked_cross_entropy(logits, future, mask)
+        logits = self.output_head.logits(
+            self.net.apply({"params": params}, context, actions, inputs)
+        )
+        loss, accuracy = self.output_head.cross_entropy(logits, future, mask)
         metrics = {
             "loss": loss,
             "accuracy": accuracy,
@@ -262,11 +298,12 @@ class ManipWorldModel:
     def _decode_window(self, params, context, actions, key, steps, temperature):
         """MaskGIT decoding of h <= horizon frames at once: i32 [B, h, N]."""
         b, h, _ = actions.shape
-        n, v = self.num_tokens, self.vocab_size
+        n, head = self.num_tokens, self.output_head
 
-        def tokens_to_logits(tokens):  # i32 [B, h N] -> f32 [B, h N, V]
+        def tokens_to_logits(tokens):  # i32 [B, h N] -> f32 [B, h N, V] | [B, h N, D, Lmax]
             future = tokens.reshape(b, h, n)
-            return self.net.apply({"params": params}, context, actions, future).reshape(b, h * n, v)
+            out = self.net.apply({"params": params}, context, actions, future)
+            return head.logits(out.reshape(b, h * n, head.out_dim))
 
         init = jnp.full((b, h * n), self.mask_id, jnp.int32)
         tokens = maskgit.decode(
@@ -278,6 +315,7 @@ class ManipWorldModel:
             temperature=temperature,
             method=self.config.mask_method,
             choice_temperature=self.config.choice_temperature,
+            sample_fn=head.sample_fn,
         )
         return tokens.reshape(b, h, n)
 

@@ -1,5 +1,5 @@
 """Configuration of the manipulation world model: `ManipConfig` (hyperparameters and their
-validation), `preset` (the tiny / small / paper sizes) and the preset and dtype names.
+validation), `preset` (the tiny / small / paper sizes) and the preset, head and dtype names.
 
 The model and its architecture are documented in wmplan/world_models/manip.py (including the
 parameter count of the `paper` preset against Tab. 6), which re-exports these names
@@ -11,7 +11,8 @@ from __future__ import annotations
 import dataclasses
 import numbers
 
-from wmplan.world_models import maskgit
+from wmplan.world_models import fsq_head, maskgit
+from wmplan.world_models.fsq_head import HEADS as HEADS
 
 PRESETS = ("tiny", "small", "paper")
 _DTYPES = ("float32", "bfloat16")
@@ -25,10 +26,14 @@ class ManipConfig:
       num_tokens: N tokens per frame (CompACT: 8 or 16).
       vocab_size: V token ids per position (CompACT's FSQ (8, 8, 8, 5, 5, 5): 64,000); the
         mask id is V.
+      levels: FSQ levels of the tokens (prod = V for the factorised head; the registry's
+        `for_tokenizer` takes them from the tokenizer).
       context: tau context frames (paper 2).
       horizon: H, the most future frames predicted in one pass; the trained maximum (paper 14).
       action_dim: A (the `push` env: 2; `manipulator`: 5; RoboNet: 5).
       depth, dim, mlp_dim, heads: transformer blocks, width, MLP width, attention heads.
+      head: output head, "full" (one V-way softmax, the paper's) or "factorized" (one
+        softmax per FSQ channel, sum(levels) logits; see wmplan/world_models/fsq_head.py).
       decode_steps: MaskGIT steps of `predict` per window of up to H frames (paper 100).
       mask_method: MaskGIT schedule for training ratios and decoding.
       mask_per_frame: draw one training mask ratio per future frame (True) rather than one per
@@ -39,6 +44,7 @@ class ManipConfig:
 
     num_tokens: int = 16
     vocab_size: int = 64_000
+    levels: tuple[int, ...] = (8, 8, 8, 5, 5, 5)
     context: int = 2
     horizon: int = 14
     action_dim: int = 2
@@ -46,6 +52,7 @@ class ManipConfig:
     dim: int = 384
     mlp_dim: int = 1536
     heads: int = 6
+    head: str = "full"
     decode_steps: int = 32
     mask_method: str = "cosine"
     mask_per_frame: bool = True
@@ -66,6 +73,8 @@ class ManipConfig:
             raise ValueError(
                 f"ManipConfig.dim={self.dim} must be divisible by ManipConfig.heads={self.heads}"
             )
+        levels = fsq_head.check_config("ManipConfig", self.head, self.levels, self.vocab_size)
+        object.__setattr__(self, "levels", levels)
         if self.mask_method not in maskgit.SCHEDULES:
             raise ValueError(
                 f"ManipConfig.mask_method must be one of {maskgit.SCHEDULES}; "
@@ -86,8 +95,9 @@ class ManipConfig:
 def preset(name: str) -> ManipConfig:
     """`tiny` (CPU tests: depth 2, width 64, H 4, N 8 like the tiny CompACT), `small` (one GPU,
     minutes: depth 6, width 384, H 14, N 16), `paper` (Tab. 6: depth 16, width 1024, MLP 4096,
-    16 heads, H 14, 100 decoding steps). All use V = 64,000 and A = 2 (`push`); match them to
-    the tokenizer and env with `dataclasses.replace`."""
+    16 heads, H 14, 100 decoding steps). All use V = 64,000 (FSQ (8, 8, 8, 5, 5, 5)), the
+    full head and A = 2 (`push`); match them to the tokenizer and env with
+    `dataclasses.replace` (e.g. ``levels=(4, 4), vocab_size=16, head="factorized"``)."""
     if name == "tiny":
         return ManipConfig(
             num_tokens=8, horizon=4, depth=2, dim=64, mlp_dim=128, heads=4, decode_steps=4

@@ -81,9 +81,10 @@ def _position_ids(context: int, horizon: int, num_tokens: int) -> tuple[np.ndarr
 
 
 class BlockCausalTransformer(nn.Module):
-    """(context i32 [B, tau, N], actions f32 [B, h, A], future i32 [B, h, N]) -> logits
-    f32 [B, h, N, V] for any 1 <= h <= max_horizon (the sequence, mask and position ids are
-    built for h, a prefix of the max_horizon layout)."""
+    """(context i32 [B, tau, N], actions f32 [B, h, A], future i32 [B, h, N]) -> head outputs
+    f32 [B, h, N, out_dim] for any 1 <= h <= max_horizon (the sequence, mask and position ids
+    are built for h, a prefix of the max_horizon layout). out_dim: V (None, the default; the
+    full head's logits) or sum(levels) (the factorised head's flat per-channel logits)."""
 
     num_tokens: int
     vocab_size: int
@@ -94,6 +95,7 @@ class BlockCausalTransformer(nn.Module):
     num_heads: int
     mlp_dim: int
     dtype: Any = jnp.float32
+    out_dim: int | None = None
 
     @nn.compact
     def __call__(self, context: jax.Array, actions: jax.Array, future: jax.Array) -> jax.Array:
@@ -131,7 +133,6 @@ class BlockCausalTransformer(nn.Module):
         feats = nn.LayerNorm(use_scale=False, use_bias=False, dtype=self.dtype, name="head_norm")(
             feats
         )
-        logits = nn.Dense(self.vocab_size, dtype=self.dtype, name="head")(
-            modulate(feats, shift, scale)
-        )
-        return logits.reshape(b, h, n, self.vocab_size).astype(jnp.float32)
+        out_dim = self.vocab_size if self.out_dim is None else self.out_dim
+        logits = nn.Dense(out_dim, dtype=self.dtype, name="head")(modulate(feats, shift, scale))
+        return logits.reshape(b, h, n, out_dim).astype(jnp.float32)

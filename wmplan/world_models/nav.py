@@ -13,7 +13,8 @@ frames of N tokens) and the action a_t = (dx, dy, dyaw):
       x += g2 * CrossAttn(q = mod(LN(x)), K, V)         to the tau * N history tokens
       x += g3 * FFN(mod(LN(x)))
   final adaLN + head: "full" Dense to V logits (the exact 64,000-way softmax), or "factorized"
-  one softmax per FSQ channel (sum(levels) logits; log p(token) = sum_d log p_d(digit_d)).
+  one softmax per FSQ channel (sum(levels) logits; log p(token) = sum_d log p_d(digit_d));
+  both heads' tables, log-probs, loss and sampler are `fsq_head.OutputHead`'s.
 
 Deviation from NWM's CDiT: NWM also adaLN-modulates the context frames before its
 cross-attention, which makes the history's keys/values depend on the action. Here they do
@@ -47,10 +48,9 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from wmplan.tokenizers.fsq import FSQ
 from wmplan.world_models import maskgit
+from wmplan.world_models.fsq_head import OutputHead
 
 # The config and the network live in nav_config.py and nav_net.py; their names are
 # re-exported here so `from wmplan.world_models.nav import ...` and `nav.X` keep working.
@@ -65,9 +65,6 @@ from wmplan.world_models.nav_net import HistoryCache, NavCDiT
 from wmplan.world_models.nav_net import _cross_attention as _cross_attention
 from wmplan.world_models.nav_net import _dense_init as _dense_init
 from wmplan.world_models.nav_net import _init as _init
-
-_NEG = -1e9  # logit of the padding levels of the factorised head (finite: no 0 * inf NaNs)
-
 
 # -- validation ----------------------------------------------------------------------------------
 
@@ -99,21 +96,14 @@ class NavWorldModel:
 
     def __init__(self, config: NavConfig):
         self.config = config
-        self.fsq = FSQ(config.levels)
-        levels = np.asarray(self.fsq.levels)
-        # Flat sum(levels) head outputs -> padded [D, Lmax] (static gather tables).
-        lmax = int(levels.max())
-        offsets = np.concatenate([[0], np.cumsum(levels)[:-1]])
-        level_idx = np.arange(lmax)[None, :]
-        self._valid = level_idx < levels[:, None]  # bool [D, Lmax]
-        self._gather = np.where(self._valid, offsets[:, None] + level_idx, 0)  # i32 [D, Lmax]
-        self._basis = np.concatenate([[1], np.cumprod(levels[:-1])]).astype(np.int32)  # [D]
-        out_dim = config.vocab_size if config.head == "full" else int(levels.sum())
+        # The head-dependent pieces (tables, log-probs, loss, sampler): fsq_head.OutputHead.
+        self.output_head = OutputHead(config.head, config.levels, config.vocab_size)
+        self.fsq = self.output_head.fsq
         self.net = NavCDiT(
             num_tokens=config.num_tokens,
             context=config.context,
             vocab_size=config.vocab_size,
-            out_dim=out_dim,
+            out_dim=self.output_head.out_dim,
             dim=config.dim,
             depth=config.depth,
             num_heads=config.heads,
@@ -258,7 +248,7 @@ class NavWorldModel:
             cache.v,
             method=NavCDiT.future_logits,
         )
-        return self._channel_logits(out) if self.factorized else out
+        return self.output_head.logits(out)
 
     def logits(
         self,
@@ -290,31 +280,17 @@ class NavWorldModel:
         cache = self.history_cache(params, history, history_mask=history_mask)
         return self.logits_from_cache(params, cache, action, tokens, rel_time=rel_time)
 
-    def _channel_logits(self, flat: jax.Array) -> jax.Array:
-        """f32 [..., sum(levels)] -> padded per-channel logits f32 [..., D, Lmax]."""
-        return jnp.where(self._valid, flat[..., self._gather], _NEG)
-
     def log_probs(self, logits: jax.Array) -> jax.Array:
         """Joint log-probabilities f32 [..., V] from `logits` of either head.
 
         For the factorised head, log p(token) = sum_d log_softmax(channel d)[digit_d].
         Materialises V per token: meant for small V, tests and analysis, not the planner.
         """
-        if not self.factorized:
-            return jax.nn.log_softmax(logits.astype(jnp.float32), axis=-1)
-        logp = jax.nn.log_softmax(logits.astype(jnp.float32), axis=-1)  # [..., D, Lmax]
-        digits = self.fsq.indices_to_digits(jnp.arange(self.vocab_size))  # i32 [V, D]
-        channels = jnp.arange(self.fsq.num_channels)
-        return jnp.sum(logp[..., channels, digits], axis=-1)  # [..., V]
+        return self.output_head.log_probs(logits)
 
     def token_log_prob(self, logits: jax.Array, tokens: jax.Array) -> jax.Array:
         """log p(tokens) f32 [...] from `logits` of either head and tokens int [...] in [0, V)."""
-        logp = jax.nn.log_softmax(logits.astype(jnp.float32), axis=-1)
-        tokens = jnp.asarray(tokens).astype(jnp.int32)
-        if not self.factorized:
-            return jnp.take_along_axis(logp, tokens[..., None], axis=-1)[..., 0]
-        digits = self.fsq.indices_to_digits(tokens)  # i32 [..., D]
-        return jnp.sum(jnp.take_along_axis(logp, digits[..., None], axis=-1)[..., 0], axis=-1)
+        return self.output_head.token_log_prob(logits, tokens)
 
     # -- training ------------------------------------------------------------------------------
     def train_history_mask(self, key: jax.Array, batch: int) -> jax.Array:
@@ -339,17 +315,6 @@ class NavWorldModel:
             return None
         shape = (batch, self.context, self.num_tokens)
         return (jax.random.uniform(key, (math.prod(shape),)) < p).reshape(shape)
-
-    def _cross_entropy(self, logits, targets, mask):
-        """(loss, accuracy) over masked positions; token-level for both heads."""
-        if not self.factorized:
-            return maskgit.masked_cross_entropy(logits, targets, mask)
-        nll = -self.token_log_prob(logits, targets)  # f32 [B, N]
-        digits = self.fsq.indices_to_digits(targets)  # i32 [B, N, D]
-        correct = jnp.all(jnp.argmax(logits, axis=-1) == digits, axis=-1)  # bool [B, N]
-        weight = mask.astype(jnp.float32)
-        denom = jnp.maximum(jnp.sum(weight), 1.0)
-        return jnp.sum(nll * weight) / denom, jnp.sum(correct * weight) / denom
 
     def loss(
         self, params: dict[str, Any], batch: dict[str, jax.Array], key: jax.Array
@@ -386,7 +351,7 @@ class NavWorldModel:
         logits = self.logits(
             params, history, action, inputs, rel_time=rel_time, history_mask=history_mask
         )
-        loss, accuracy = self._cross_entropy(logits, targets, mask)
+        loss, accuracy = self.output_head.cross_entropy(logits, targets, mask)
         metrics = {
             "loss": loss,
             "accuracy": accuracy,
@@ -399,13 +364,10 @@ class NavWorldModel:
     def _sample_factorized(
         self, key: jax.Array, logits: jax.Array, temperature: jax.Array
     ) -> tuple[jax.Array, jax.Array]:
-        """`maskgit.decode` sampler: per-channel logits f32 [B, N, D, Lmax], temperature f32
-        [B] -> (tokens i32 [B, N], log p(tokens) f32 [B, N]); the channels are independent
-        given the inputs, so sampling each is sampling the joint."""
-        gumbel = jax.random.gumbel(key, (logits.size,)).reshape(logits.shape)
-        digits = jnp.argmax(logits + temperature[:, None, None, None] * gumbel, axis=-1)
-        tokens = jnp.sum(digits.astype(jnp.int32) * self._basis, axis=-1)
-        return tokens, self.token_log_prob(logits, tokens)
+        """The factorised head's `maskgit.decode` sampler (`OutputHead.sample_factorized`):
+        per-channel logits f32 [B, N, D, Lmax], temperature f32 [B] -> (tokens i32 [B, N],
+        log p(tokens) f32 [B, N])."""
+        return self.output_head.sample_factorized(key, logits, temperature)
 
     def step_from_cache(
         self,
@@ -439,7 +401,7 @@ class NavWorldModel:
             temperature=temperature,
             method=cfg.mask_method,
             choice_temperature=cfg.choice_temperature,
-            sample_fn=self._sample_factorized if self.factorized else None,
+            sample_fn=self.output_head.sample_fn,
         )
 
     def step(

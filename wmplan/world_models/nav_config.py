@@ -11,11 +11,10 @@ import dataclasses
 import numbers
 from typing import Any
 
-from wmplan.tokenizers.fsq import FSQ
-from wmplan.world_models import maskgit
+from wmplan.world_models import fsq_head, maskgit
+from wmplan.world_models.fsq_head import HEADS as HEADS
 
 PRESETS = ("tiny", "small", "paper")
-HEADS = ("full", "factorized")
 _DTYPES = ("float32", "bfloat16")
 
 
@@ -72,19 +71,8 @@ class NavConfig:
             raise ValueError(
                 f"NavConfig.dim={self.dim} must be divisible by NavConfig.heads={self.heads}"
             )
-        if self.head not in HEADS:
-            raise ValueError(f"NavConfig.head must be one of {HEADS}; got {self.head!r}")
-        try:
-            fsq = FSQ(tuple(self.levels))
-        except ValueError as e:
-            raise ValueError(f"NavConfig.levels: {e}") from None
-        object.__setattr__(self, "levels", fsq.levels)
-        if self.head == "factorized" and fsq.codebook_size != self.vocab_size:
-            raise ValueError(
-                f"NavConfig.levels must satisfy prod(levels) == vocab_size for the factorized "
-                f"head; got prod({fsq.levels}) = {fsq.codebook_size}, vocab_size "
-                f"{self.vocab_size}"
-            )
+        levels = fsq_head.check_config("NavConfig", self.head, self.levels, self.vocab_size)
+        object.__setattr__(self, "levels", levels)
         for name, hi_closed in (
             ("history_mask_prob", True),
             ("history_mask_max_ratio", True),
