@@ -56,6 +56,22 @@ def test_pipeline_runs_end_to_end_and_resumes(tmp_path):
     )
 
 
+def test_each_planning_row_rewrites_the_table_atomically(tmp_path):
+    # the table is rewritten after every world model's row, so a run stopped between two
+    # planning stages still leaves the rows it has
+    row = {"tokenizer": "compact8", "num_tokens": 8, "ate": 0.5, "rpe": 0.1, "device": "cpu",
+           "plan_latency": {"median_s": 0.01}, "closed_loop": None}  # fmt: skip
+    for rows in ([row], [row, {**row, "tokenizer": "target", "num_tokens": 64}]):
+        compact_nav._write_table(tmp_path, rows, _TINY)
+        summary = json.loads((tmp_path / "planning_summary.json").read_text())
+        assert [r["tokenizer"] for r in summary] == [r["tokenizer"] for r in rows]
+        table = (tmp_path / "table.md").read_text()
+        assert table.count("| compact8 | 8 |") == 1 and ("| target | 64 |" in table) == (
+            len(rows) == 2
+        )
+    assert not list(tmp_path.glob("*.tmp"))
+
+
 def test_deadline_skips_later_stages(tmp_path):
     cfg = dataclasses.replace(_TINY, deadline=0.0)
     lines = []

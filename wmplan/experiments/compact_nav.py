@@ -15,7 +15,8 @@ after an interruption or a deadline picks up where it stopped):
 
 Results land in ``<out>/eval/`` (tokenizer_eval.json, reconstructions.png),
 ``<out>/wm_eval/`` (world_model_eval.json, rollouts.png) and ``<out>/plan_<tokenizer>/``
-(planning.json, trajectories.png, candidates.png); the summary table is ``<out>/table.md``.
+(planning.json, trajectories.png, candidates.png); the summary table is ``<out>/table.md``,
+rewritten after each planning row.
 
 Settings come in presets (`PRESETS`): ``quickstart`` (tiny models, a CPU finishes in
 minutes; what ``wmplan quickstart`` runs without a GPU), ``small`` (one GPU, ~20 minutes)
@@ -154,6 +155,20 @@ PRESETS: dict[str, NavExperiment] = {
     "small": NavExperiment(),
     "paper": NavExperiment(preset="paper", wm_steps=20_000, batch_size=128, lr=1e-4),
 }
+
+
+def _write_table(out: pathlib.Path, rows: list[dict], cfg: NavExperiment) -> None:
+    """Writes <out>/table.md and <out>/planning_summary.json for `rows` (each atomically,
+    through a temporary file)."""
+    table = format_table(rows)
+    planner = f"CEM N {cfg.population}, K 5, I 1, M {cfg.rollouts}, H 8, latent cost"
+    device = rows[0]["device"]
+    text = f"{table}\n\ndevice: {device}; planner: {planner}; {cfg.pairs} held-out pairs\n"
+    for path, content in ((out / "table.md", text),
+                          (out / "planning_summary.json", json.dumps(rows, indent=1))):  # fmt: skip
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(content)
+        tmp.replace(path)
 
 
 def world_model_overrides(config: NavExperiment, num_tokens: int) -> tuple:
@@ -320,18 +335,9 @@ def run(
         rows.append({"tokenizer": name, **{k: v for k, v in r.items() if "per_pair" not in k}})
         log(f"   {name}: ATE {r['ate']:.3f} m, RPE {r['rpe']:.3f} m, plan "
             f"{r['plan_latency']['median_s'] * 1e3:.1f} ms")  # fmt: skip
-    table = ""
-    if rows:
-        table = format_table(rows)
-        device = rows[0]["device"]
-        planner = f"CEM N {cfg.population}, K 5, I 1, M {cfg.rollouts}, H 8, latent cost"
-        text = f"{table}\n\ndevice: {device}; planner: {planner}; {cfg.pairs} held-out pairs\n"
-        tmp = out / "table.md.tmp"
-        tmp.write_text(text)
-        tmp.replace(out / "table.md")
-        summary = out / "planning_summary.json"
-        summary.with_suffix(".tmp").write_text(json.dumps(rows, indent=1))
-        summary.with_suffix(".tmp").replace(summary)
+        # after every row, so a run stopped later (deadline, kill) still leaves its table
+        _write_table(out, rows, cfg)
+    table = format_table(rows) if rows else ""
     seconds = time.monotonic() - t0
     log(f"== done in {seconds:.0f} s")
     return {
