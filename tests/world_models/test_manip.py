@@ -11,6 +11,7 @@ import numpy as np
 import optax
 import pytest
 
+from tests.world_models._manip_data import random_inputs, shift_batch
 from wmplan.world_models import manip
 
 _B, _TAU, _H, _N, _V, _A = 2, 2, 4, 4, 16, 2
@@ -34,12 +35,7 @@ def params():
 @pytest.fixture(scope="module")
 def inputs():
     """context i32 [B, tau, N], actions f32 [B, H, A], partly masked future i32 [B, H, N]."""
-    k1, k2, k3, k4 = jax.random.split(jax.random.key(1), 4)
-    context = jax.random.randint(k1, (_B, _TAU, _N), 0, _V)
-    actions = jax.random.normal(k2, (_B, _H, _A))
-    future = jax.random.randint(k3, (_B, _H, _N), 0, _V)
-    future = jnp.where(jax.random.bernoulli(k4, 0.5, future.shape), _WM.mask_id, future)
-    return context, actions, future
+    return random_inputs(_WM, _B, jax.random.key(1))
 
 
 # -- config ------------------------------------------------------------------------------------
@@ -193,16 +189,7 @@ def test_predict_beyond_the_trained_horizon_slides_a_window(params, inputs):
 
 
 def _shift_batch(key: jax.Array, batch: int) -> dict[str, jax.Array]:
-    """Frames z_{k+1} = (z_k + o_k) mod V with o_k in {0, 1, 2, 3}; action a_k = (cos, sin) of
-    o_k pi / 2. The first frame is uniform; the second context frame is shifted by a random o."""
-    k_first, k_offset = jax.random.split(key)
-    first = jax.random.randint(k_first, (batch, _N), 0, _V)
-    offsets = jax.random.randint(k_offset, (batch, _TAU - 1 + _H), 0, 4)
-    shift = jnp.concatenate([jnp.zeros((batch, 1), jnp.int32), jnp.cumsum(offsets, 1)], 1)
-    frames = (first[:, None] + shift[:, :, None]) % _V  # [B, tau + H, N]
-    angle = offsets[:, _TAU - 1 :] * (jnp.pi / 2)  # the H offsets the actions drive
-    actions = jnp.stack([jnp.cos(angle), jnp.sin(angle)], -1)  # [B, H, 2]
-    return {"context": frames[:, :_TAU], "actions": actions, "future": frames[:, _TAU:]}
+    return shift_batch(_WM, key, batch)  # z_{k+1} = (z_k + o_k) mod V, o_k from the action
 
 
 def test_loss_with_one_mask_ratio_per_example(params):

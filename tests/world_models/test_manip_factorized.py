@@ -13,6 +13,7 @@ import numpy as np
 import optax
 import pytest
 
+from tests.world_models._manip_data import random_inputs, shift_batch
 from wmplan.tokenizers import registry as tok_registry
 from wmplan.world_models import manip
 from wmplan.world_models import registry as wm_registry
@@ -42,12 +43,7 @@ def params():
 @pytest.fixture(scope="module")
 def inputs():
     """context i32 [B, tau, N], actions f32 [B, H, A], partly masked future i32 [B, H, N]."""
-    k1, k2, k3, k4 = jax.random.split(jax.random.key(1), 4)
-    context = jax.random.randint(k1, (_B, _TAU, _N), 0, _V)
-    actions = jax.random.normal(k2, (_B, _H, _A))
-    future = jax.random.randint(k3, (_B, _H, _N), 0, _V)
-    future = jnp.where(jax.random.bernoulli(k4, 0.5, future.shape), _WM.mask_id, future)
-    return context, actions, future
+    return random_inputs(_WM, _B, jax.random.key(1))
 
 
 def test_config_and_parameter_trees():
@@ -122,15 +118,7 @@ def test_sampling_returns_ids_in_range(params, inputs):
 
 
 def _shift_batch(key: jax.Array, batch: int) -> dict[str, jax.Array]:
-    """test_manip.py's task: z_{k+1} = (z_k + o_k) mod V, o_k in {0..3} given by the action."""
-    k_first, k_offset = jax.random.split(key)
-    first = jax.random.randint(k_first, (batch, _N), 0, _V)
-    offsets = jax.random.randint(k_offset, (batch, _TAU - 1 + _H), 0, 4)
-    shift = jnp.concatenate([jnp.zeros((batch, 1), jnp.int32), jnp.cumsum(offsets, 1)], 1)
-    frames = (first[:, None] + shift[:, :, None]) % _V  # [B, tau + H, N]
-    angle = offsets[:, _TAU - 1 :] * (jnp.pi / 2)
-    actions = jnp.stack([jnp.cos(angle), jnp.sin(angle)], -1)  # [B, H, 2]
-    return {"context": frames[:, :_TAU], "actions": actions, "future": frames[:, _TAU:]}
+    return shift_batch(_WM, key, batch)  # z_{k+1} = (z_k + o_k) mod V, o_k from the action
 
 
 def test_training_lowers_the_loss(params):
