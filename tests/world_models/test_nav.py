@@ -299,7 +299,7 @@ def test_factorized_sampler_recovers_target():
             jnp.full((_B, _N), wm.mask_id, jnp.int32),
             mask_id=wm.mask_id,
             num_steps=4,
-            sample_fn=wm._sample_factorized,
+            sample_fn=wm.output_head.sample_fn,
         )
     )
     np.testing.assert_array_equal(decode(jax.random.key(15)), target)

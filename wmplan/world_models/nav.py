@@ -361,14 +361,6 @@ class NavWorldModel:
         return loss, metrics
 
     # -- inference -----------------------------------------------------------------------------
-    def _sample_factorized(
-        self, key: jax.Array, logits: jax.Array, temperature: jax.Array
-    ) -> tuple[jax.Array, jax.Array]:
-        """The factorised head's `maskgit.decode` sampler (`OutputHead.sample_factorized`):
-        per-channel logits f32 [B, N, D, Lmax], temperature f32 [B] -> (tokens i32 [B, N],
-        log p(tokens) f32 [B, N])."""
-        return self.output_head.sample_factorized(key, logits, temperature)
-
     def step_from_cache(
         self,
         params: dict[str, Any],
