@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from wmplan.world_models import maskgit
+from wmplan.world_models import categorical, maskgit
 
 _B, _N, _V = 2, 8, 5
 _MASK = _V  # mask id outside the vocabulary, as the world models use
@@ -227,7 +227,7 @@ def _chi_bound(df: int) -> float:
     return df + 6.0 * math.sqrt(2.0 * df)  # ~6 sigma: the seeds are fixed, this is not flaky
 
 
-_sample = jax.jit(maskgit.sample_categorical)
+_sample = jax.jit(categorical.sample_categorical)
 
 
 @pytest.mark.parametrize("vocab", [5, 37, 1000])  # one block; padded blocks; many blocks
@@ -284,7 +284,7 @@ def test_sample_categorical_never_draws_neg_inf():
     for u in (0.0, 0.5, below_one):
         for temp in (1.0, 0.3, 7.0, 1e-42):  # 1/T overflows f32 for the last
             u_row = jnp.full((5,), u, jnp.float32)
-            out, _ = maskgit._categorical_from_uniforms(
+            out, _ = categorical.categorical_from_uniforms(
                 jnp.asarray(logits), jnp.full((5,), temp), u_row, u_row
             )
             out = np.asarray(out)
