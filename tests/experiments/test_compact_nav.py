@@ -99,6 +99,8 @@ def test_decode_steps_cap_applies_only_to_many_token_models():
         ({"tokens": ()}, "tokens"),
         ({"closed_loop_episodes": -1}, "closed_loop_episodes"),
         ({"max_wm_decode_steps": 0}, "max_wm_decode_steps"),
+        ({"closed_loop_on": ("compact32",)}, "closed_loop_on"),
+        ({"wm_on": ("compact7",)}, "wm_on"),
     ],
 )
 def test_bad_settings_name_the_field(change, message):

@@ -96,6 +96,11 @@ class NavExperiment:
     latency_repeats: int = 20
     deadline: float | None = None
 
+    @property
+    def tokenizer_names(self) -> tuple[str, ...]:
+        """The tokenizers trained: "target" and "compact<N>" for each N of `tokens`."""
+        return ("target", *(f"compact{n}" for n in self.tokens))
+
     def validate(self) -> None:
         if self.preset not in ("tiny", "small", "paper"):
             raise ValueError(f"preset must be 'tiny', 'small' or 'paper'; got {self.preset!r}")
@@ -120,6 +125,14 @@ class NavExperiment:
         if self.max_wm_decode_steps is not None and self.max_wm_decode_steps < 1:
             raise ValueError(f"max_wm_decode_steps must be None or >= 1; got "
                              f"{self.max_wm_decode_steps!r}")  # fmt: skip
+        # wm_on / closed_loop_on filter the trained tokenizers (presets list more names than
+        # a given --tokens trains); one that selects none of them asks for nothing.
+        names = self.tokenizer_names
+        for field in ("wm_on", "closed_loop_on"):
+            chosen = getattr(self, field)
+            if chosen and not set(chosen) & set(names):
+                raise ValueError(f"{field} selects none of the tokenizers this experiment "
+                                 f"trains {names}; got {tuple(chosen)}")  # fmt: skip
         if self.steps_per_episode < 13:
             raise ValueError(
                 f"steps_per_episode must be >= 13 (4 history frames + 8 planned steps + 1); "

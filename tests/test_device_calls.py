@@ -1,0 +1,77 @@
+"""The GPU runs in benchmarks/device_calls/*.sh use flags their programs accept.
+
+A device session is 30 minutes; a flag renamed in the code but not in a script costs a whole
+call. Every command a script times is parsed here by the program's own argument parser (the
+real `parse_args`, stopped right after it returns), and the nav experiment's settings are
+validated as its `main` would.
+"""
+
+from __future__ import annotations
+
+import argparse
+import pathlib
+import shlex
+
+import pytest
+
+from benchmarks import sharding as sharding_bench
+from benchmarks import world_models as wm_bench
+from wmplan import cli
+from wmplan.experiments import compact_manip, compact_nav
+
+CALLS = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "device_calls"
+MAINS = {
+    ("-m", "benchmarks.sharding"): sharding_bench.main,
+    ("-m", "benchmarks.world_models"): wm_bench.main,
+    ("experiments/compact_nav.py",): compact_nav.main,
+    ("experiments/compact_manip.py",): compact_manip.main,
+}
+
+
+class _Parsed(Exception):
+    def __init__(self, namespace: argparse.Namespace):
+        super().__init__("parsed")
+        self.namespace = namespace
+
+
+def _commands() -> list[tuple[str, list[str]]]:
+    """(script name, argv after `timeout N`) of every timed command of every script."""
+    found = []
+    for script in sorted(CALLS.glob("call*.sh")):
+        for line in script.read_text().splitlines():
+            words = shlex.split(line.replace("$B", "python3 -m wmplan.cli bench"), comments=True)
+            if not words or words[0] != "timeout":
+                continue
+            argv = words[2:]
+            for stop in (">", ">>", "2>&1"):  # drop redirections
+                if stop in argv:
+                    argv = argv[: argv.index(stop)]
+            found.append((script.name, [w.replace("$OUT", "/tmp/out") for w in argv]))
+    return found
+
+
+def test_every_script_has_commands():
+    names = {name for name, _ in _commands()}
+    assert {"call0.sh", "call1.sh", "call2.sh", "call3.sh"} <= names
+
+
+@pytest.mark.parametrize("script,argv", _commands(), ids=lambda v: v if isinstance(v, str) else "")
+def test_command_parses(script, argv, monkeypatch):
+    assert argv[0] == "python3", (script, argv)
+    if argv[1:4] == ["-m", "wmplan.cli", "bench"]:
+        run, args = cli.main, argv[3:]
+    else:
+        key = next((k for k in MAINS if tuple(argv[1 : 1 + len(k)]) == k), None)
+        assert key is not None, f"{script}: no parser known for {argv[:3]}"
+        run, args = MAINS[key], argv[1 + len(key) :]
+
+    real = argparse.ArgumentParser.parse_args
+
+    def parse_then_stop(self, args=None, namespace=None):
+        raise _Parsed(real(self, args, namespace))
+
+    monkeypatch.setattr(argparse.ArgumentParser, "parse_args", parse_then_stop)
+    with pytest.raises(_Parsed) as parsed:  # a bad flag raises SystemExit(2) instead
+        run(args)
+    if run is compact_nav.main:
+        compact_nav.config_from_args(parsed.value.namespace).validate()
