@@ -6,3 +6,4 @@ export PYTHONPATH=/tmp/site:/tmp/src PYTHONUNBUFFERED=1 JAX_PLATFORMS=cuda TQDM_
 B="python3 -m wmplan.cli bench"
 nvidia-smi --query-gpu=name,memory.total --format=csv > $OUT/gpu_$CALL.txt 2>&1
 cd /tmp/src
+python3 benchmarks/device_calls/preflight.py | tee $OUT/preflight_$CALL.txt

@@ -9,6 +9,7 @@ assert on its report. Single-process helpers are tested in-process.
 import pathlib
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -107,6 +108,19 @@ def test_initialize_distributed_validates(monkeypatch):
         sh.initialize_distributed(process_id=2)
     with pytest.raises(ValueError, match="num_devices"):
         sh.make_mesh(jax.device_count() + 1)
+
+
+def test_batch_shardings_and_a_host_batch_into_the_sharded_step():
+    mesh = sh.make_mesh(1)
+    batch = {"x": np.arange(6, dtype=np.float32).reshape(3, 2), "t": np.float32(2.0)}
+    shardings = sh.batch_shardings(batch, mesh)
+    assert shardings == {"x": sh.batch_sharding(mesh), "t": sh.replicated(mesh)}
+    # what fit does on one process: the numpy batch goes into the call as it is
+    step = sh.jit_sharded_step(
+        lambda s, b: (s + 1, {"m": jnp.sum(b["x"]) * b["t"]}), mesh, sh.replicated(mesh), shardings
+    )
+    state, metrics = step(jax.device_put(jnp.zeros(()), sh.replicated(mesh)), batch)
+    assert float(state) == 1.0 and float(metrics["m"]) == 30.0
 
 
 def test_shard_batch_single_device():

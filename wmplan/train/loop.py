@@ -48,7 +48,13 @@ from tqdm.auto import tqdm
 from wmplan.train.checkpoint import CheckpointManager, _atomic_write_text, normalize_config
 from wmplan.train.logging import MetricsLog, tensorboard_writer
 from wmplan.train.optim import OptimConfig, make_optimizer, make_schedule
-from wmplan.train.sharding import is_primary, jit_sharded_step, shard_batch, state_sharding
+from wmplan.train.sharding import (
+    batch_shardings,
+    is_primary,
+    jit_sharded_step,
+    shard_batch,
+    state_sharding,
+)
 from wmplan.train.state import TrainState
 
 __all__ = ["fit", "train_step"]
@@ -361,20 +367,25 @@ def _abstract_state(init_state, keys, mesh, fsdp):
 def _compile_step(step_fn, abstract, state_shardings, first_batch, mesh):
     """The update program of `fit`: `(compiled, put, batch)`.
 
-    `put(host batch) -> device batch` (identity without a mesh: the call transfers it;
-    `shard_batch` with one), `compiled(state, batch) -> (state, metrics)` AOT-compiled for
-    `abstract` and `batch = put(first_batch)`, the state donated. `benchmarks/sharding.py`
-    times exactly this program with and without a mesh.
+    `put(host batch) -> call argument`, `compiled(state, batch) -> (state, metrics)`
+    AOT-compiled for `abstract` and `batch = put(first_batch)`, the state donated.
+    `benchmarks/sharding.py` times exactly this program with and without a mesh.
+
+    On one process `put` is the identity with a mesh too: the compiled call places the host
+    batch by its input shardings. A `device_put` of each leaf first (`shard_batch`) cost
+    ~0.5 ms of host time a step on a CPU, and made a `small` nav world-model update 33 %
+    slower on an H100 (9.0 -> 11.9 ms, benchmarks/RESULTS.md). Several processes must
+    assemble global arrays from their slices, so there `put` is `shard_batch`.
     """
+    identity = lambda b: b  # noqa: E731
     if mesh is None:
-        put = lambda b: b  # noqa: E731
+        put = identity
         jitted = jax.jit(step_fn, donate_argnums=0, out_shardings=(state_shardings, None))
     else:
-        put = functools.partial(shard_batch, mesh=mesh)
+        in_batch = batch_shardings(first_batch, mesh)  # also checks divisibility
+        put = identity if jax.process_count() == 1 else functools.partial(shard_batch, mesh=mesh)
+        jitted = jit_sharded_step(step_fn, mesh, state_shardings, in_batch)
     batch = put(first_batch)
-    if mesh is not None:
-        batch_shardings = jax.tree.map(lambda x: x.sharding, batch)
-        jitted = jit_sharded_step(step_fn, mesh, state_shardings, batch_shardings)
     # AOT: compiled once for these shapes; a batch of other shapes raises instead of
     # recompiling silently.
     return jitted.lower(abstract, batch).compile(), put, batch

@@ -42,6 +42,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 __all__ = [
     "barrier",
     "batch_sharding",
+    "batch_shardings",
     "check_batch_divisible",
     "data_shard",
     "initialize_distributed",
@@ -197,11 +198,46 @@ def _local_devices(mesh: Mesh) -> int:
     return sum(d.process_index == jax.process_index() for d in mesh.devices.flat)
 
 
+def batch_shardings(batch: Any, mesh: Mesh) -> Any:
+    """The sharding of every leaf of a host-local batch: split along the leading axis over the
+    data axis (`batch_sharding`), 0-d leaves replicated.
+
+    Args:
+        batch: a pytree of numpy/jax arrays with a common leading dimension `B_local` that the
+            number of this process's mesh devices divides.
+        mesh: a 1-D mesh.
+
+    Raises:
+        ValueError: a leading dimension the local device count does not divide (naming the
+            leaf, the batch size and the device count).
+    """
+    sharding = batch_sharding(mesh)
+    rep = replicated(mesh)
+    local = _local_devices(mesh)
+
+    def leaf(path, x):
+        if np.ndim(x) == 0:
+            return rep
+        b = np.shape(x)[0]
+        if b % local:
+            name = jax.tree_util.keystr(path, simple=True, separator=".") or "<root>"
+            raise ValueError(
+                f"batch: batch size {b} (leading dimension of leaf {name!r}) is not divisible "
+                f"by the {local} devices of the mesh's {_axis(mesh)!r} axis"
+                + (" on this process" if jax.process_count() > 1 else "")
+            )
+        return sharding
+
+    return jax.tree_util.tree_map_with_path(leaf, batch)
+
+
 def shard_batch(batch: Any, mesh: Mesh) -> Any:
     """Host-local batch -> global arrays split along the leading axis over the data axis.
 
     Each process passes its own slice (e.g. a `WindowLoader` with `**data_shard()`); the global
-    batch is the concatenation over processes in process order. One process: `device_put`.
+    batch is the concatenation over processes in process order. One process: one batched
+    `device_put`. (A jitted step with these input shardings also takes the host batch as it
+    is, and on one process that is cheaper: `fit` does so.)
 
     Args:
         batch: a pytree of numpy/jax arrays with a common leading dimension `B_local` that the
@@ -215,27 +251,16 @@ def shard_batch(batch: Any, mesh: Mesh) -> Any:
         ValueError: a leading dimension the local device count does not divide (naming the
             leaf, the batch size and the device count).
     """
-    sharding = batch_sharding(mesh)
-    rep = replicated(mesh)
-    local = _local_devices(mesh)
-    multi = jax.process_count() > 1
+    shardings = batch_shardings(batch, mesh)
+    if jax.process_count() == 1:
+        return jax.device_put(batch, shardings)
 
-    def put(path, x):
+    def put(x, s):
         if np.ndim(x) == 0:
-            return jax.device_put(x, rep)
-        b = np.shape(x)[0]
-        if b % local:
-            name = jax.tree_util.keystr(path, simple=True, separator=".") or "<root>"
-            raise ValueError(
-                f"batch: batch size {b} (leading dimension of leaf {name!r}) is not divisible "
-                f"by the {local} devices of the mesh's {_axis(mesh)!r} axis"
-                + (" on this process" if multi else "")
-            )
-        if not multi:
-            return jax.device_put(x, sharding)
-        return jax.make_array_from_process_local_data(sharding, np.asarray(x))
+            return jax.device_put(x, s)
+        return jax.make_array_from_process_local_data(s, np.asarray(x))
 
-    return jax.tree_util.tree_map_with_path(put, batch)
+    return jax.tree.map(put, batch, shardings)
 
 
 def jit_sharded_step(

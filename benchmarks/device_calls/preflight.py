@@ -1,0 +1,36 @@
+"""Imports everything the device calls use and says what is missing, before any GPU time is
+spent on a run that would fail at its first env or benchmark import.
+
+    python3 benchmarks/device_calls/preflight.py   # exit 1 (and the missing modules) if any
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+MODULES = (
+    "jax", "flax", "optax", "orbax.checkpoint", "chex", "numpy", "PIL", "matplotlib", "tqdm",
+    "mujoco", "mujoco.mjx", "brax.envs.base", "brax.envs.wrappers.training", "trimesh",
+    "wmplan.envs.registry", "wmplan.bench.planning", "wmplan.bench.closed_loop",
+    "wmplan.experiments.compact_nav", "wmplan.experiments.compact_manip",
+    "benchmarks.sharding", "benchmarks.world_models",
+)  # fmt: skip
+
+
+def main() -> int:
+    missing = []
+    for name in MODULES:
+        try:
+            importlib.import_module(name)
+        except Exception as e:  # noqa: BLE001  (any failure to import is what we report)
+            missing.append(f"{name}: {type(e).__name__}: {e}")
+    for line in missing:
+        print("preflight: cannot import", line, flush=True)
+    if not missing:
+        print(f"preflight: all {len(MODULES)} modules import", flush=True)
+    return 1 if missing else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
