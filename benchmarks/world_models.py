@@ -15,11 +15,13 @@ rollout's count is assembled from loop-free pieces (see `_rollout_flops`). Weigh
 (speed does not depend on them).
 
     python -m benchmarks.world_models --presets small paper --out benchmarks/results/wm.json
+    python -m benchmarks.world_models --kinds manip --heads full factorized --tokens 16 64
 """
 
 from __future__ import annotations
 
 import argparse
+import itertools
 
 from wmplan import runtime
 
@@ -75,11 +77,11 @@ def _rollout_flops(
     return steps * total
 
 
-def bench(kind: str, preset: str, tokens: int, batch: int, horizon: int, repeats: int) -> dict:
+def bench(
+    kind: str, preset: str, tokens: int, batch: int, horizon: int, repeats: int, head: str = "full"
+) -> dict:
     vocab = dict(COMPACT if tokens <= 16 else TARGET)
-    if kind == "manip":
-        vocab.pop("levels")
-    wm = registry.make_world_model(kind, preset, num_tokens=tokens, **vocab)
+    wm = registry.make_world_model(kind, preset, num_tokens=tokens, head=head, **vocab)
     key = jax.random.key(0)
     params = jax.jit(wm.init)(key)
     tau, a = wm.context, wm.action_dim
@@ -93,6 +95,7 @@ def bench(kind: str, preset: str, tokens: int, batch: int, horizon: int, repeats
         "num_tokens": tokens,
         "vocab_size": wm.vocab_size,
         "batch": batch,
+        "head": head,
         "horizon": horizon,
         # nav: None means N // 2 (num_decode_steps); manip: always an int
         "decode_steps": int(getattr(wm.config, "num_decode_steps", wm.config.decode_steps)),
@@ -116,30 +119,30 @@ def main(argv=None):
     p.add_argument("--presets", nargs="+", default=["small"])
     p.add_argument("--tokens", nargs="+", type=int, default=[8, 16, 64, 256])
     p.add_argument("--batches", nargs="+", type=int, default=[1, 240])
+    p.add_argument("--heads", nargs="+", default=["full"], choices=["full", "factorized"])
     p.add_argument("--horizon", type=int, default=8)
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
     report = {**report_header(), "results": []}
     print(f"device: {report['device']}, jax {report['jax']}")
-    print(f"{'kind':5s} {'preset':6s} {'tok':>4s} {'batch':>5s} {'step1 ms':>9s} "
+    print(f"{'kind':5s} {'preset':6s} {'head':10s} {'tok':>4s} {'batch':>5s} {'step1 ms':>9s} "
           f"{'rollout ms':>10s} {'TFLOP/s':>8s} {'compile s':>9s}")  # fmt: skip
     for kind in args.kinds:
         for preset in args.presets:
-            for tokens in args.tokens:
-                for batch in args.batches:
-                    r = bench(kind, preset, tokens, batch, args.horizon, args.repeats)
-                    report["results"].append(r)
-                    tf = r["rollout"]["tflops_per_s"]
-                    print(
-                        f"{kind:5s} {preset:6s} {tokens:4d} {batch:5d} "
-                        f"{r['step1']['median_s'] * 1e3:9.2f} "
-                        f"{r['rollout']['median_s'] * 1e3:10.2f} "
-                        f"{tf if tf is not None else float('nan'):8.1f} "
-                        f"{r['rollout']['compile_s']:9.1f}",
-                        flush=True,
-                    )
-                    write_report(report, args.out)  # partial results survive a timeout
+            for head, tokens, batch in itertools.product(args.heads, args.tokens, args.batches):
+                r = bench(kind, preset, tokens, batch, args.horizon, args.repeats, head)
+                report["results"].append(r)
+                tf = r["rollout"]["tflops_per_s"]
+                print(
+                    f"{kind:5s} {preset:6s} {head:10s} {tokens:4d} {batch:5d} "
+                    f"{r['step1']['median_s'] * 1e3:9.2f} "
+                    f"{r['rollout']['median_s'] * 1e3:10.2f} "
+                    f"{tf if tf is not None else float('nan'):8.1f} "
+                    f"{r['rollout']['compile_s']:9.1f}",
+                    flush=True,
+                )
+                write_report(report, args.out)  # partial results survive a timeout
     return report
 
 

@@ -74,3 +74,14 @@ def test_world_model_benchmark_smoke(tmp_path):
         # 2 frames x 4 unmasking steps ~ 8 single-step calls; XLA's own count of the compiled
         # rollout is ~1-2 of them (each loop body counted once), which this would catch
         assert r["rollout"]["flops"] > 2 * r["horizon"] * r["step1"]["flops"], r["kind"]
+
+
+def test_world_model_benchmark_heads():
+    argv = ["--kinds", "manip", "--presets", "tiny", "--tokens", "8", "--batches", "1"]
+    report = wm_bench.main([*argv, "--heads", "full", "factorized", "--horizon", "2"])
+    full, fact = report["results"]
+    assert (full["head"], fact["head"]) == ("full", "factorized")
+    # only the output layer differs: dim 64 (+ bias) -> 64,000 logits vs 8+8+8+5+5+5 = 39
+    assert full["params"] - fact["params"] == (64 + 1) * (64000 - 39)
+    # and at tiny (dim 64) that layer is most of a step's FLOPs
+    assert fact["step1"]["flops"] < full["step1"]["flops"] / 2
