@@ -31,6 +31,7 @@ import jax  # noqa: E402
 
 from benchmarks.common import report_header, time_fn, write_report  # noqa: E402
 from wmplan.world_models import registry  # noqa: E402
+from wmplan.world_models.fsq_head import HEADS  # noqa: E402
 
 COMPACT = {"vocab_size": 64000, "levels": (8, 8, 8, 5, 5, 5)}
 TARGET = {"vocab_size": 1000, "levels": (8, 5, 5, 5)}
@@ -119,7 +120,7 @@ def main(argv=None):
     p.add_argument("--presets", nargs="+", default=["small"])
     p.add_argument("--tokens", nargs="+", type=int, default=[8, 16, 64, 256])
     p.add_argument("--batches", nargs="+", type=int, default=[1, 240])
-    p.add_argument("--heads", nargs="+", default=["full"], choices=["full", "factorized"])
+    p.add_argument("--heads", nargs="+", default=["full"], choices=HEADS)
     p.add_argument("--horizon", type=int, default=8)
     p.add_argument("--repeats", type=int, default=20)
     p.add_argument("--out", default=None)

@@ -78,7 +78,9 @@ def test_world_model_benchmark_smoke(tmp_path):
 
 def test_world_model_benchmark_heads():
     argv = ["--kinds", "manip", "--presets", "tiny", "--tokens", "8", "--batches", "1"]
-    report = wm_bench.main([*argv, "--heads", "full", "factorized", "--horizon", "2"])
+    report = wm_bench.main(
+        [*argv, "--heads", "full", "factorized", "--horizon", "2", "--repeats", "1"]
+    )
     full, fact = report["results"]
     assert (full["head"], fact["head"]) == ("full", "factorized")
     # only the output layer differs: dim 64 (+ bias) -> 64,000 logits vs 8+8+8+5+5+5 = 39

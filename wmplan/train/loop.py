@@ -375,8 +375,8 @@ def _compile_step(step_fn, abstract, state_shardings, first_batch, mesh):
     batch by its input shardings. A `device_put` of each leaf first (`shard_batch`) cost
     ~1.3 ms of host time a step on a CPU (3 leaves, the previous update still running), and
     made a `small` nav world-model update 33 % slower on an H100 (8.97 -> 11.95 ms,
-    benchmarks/RESULTS.md). Several processes must
-    assemble global arrays from their slices, so there `put` is `shard_batch`.
+    benchmarks/RESULTS.md). Several processes must assemble global arrays from their slices,
+    so there `put` is `shard_batch`.
     """
     identity = lambda b: b  # noqa: E731
     if mesh is None:
