@@ -13,7 +13,21 @@ AOT-compiled `train_step` with the train state donated, plus the batch put) for 
 Each repeat is one update under `block_until_ready`, the variants interleaved so that clock
 and thermal drift hit them alike; medians (and spread) over `--repeats` after a compile and
 `--warmup` updates, compile time reported separately. The overhead is
-`100 * (median_variant / median_unsharded - 1)`; the issue's goal is <= 5 %. Models: the nav
+`100 * (median_variant / median_unsharded - 1)`; the issue's goal is <= 5 %.
+
+To tell where an overhead comes from, each variant also records (`diagnosis`):
+
+* `dispatch_ms`: the median host time until the call returns (the update is then queued on
+  an accelerator; on a CPU part of it may already have run);
+* `device_batch_ms`: the median update with the batch already on the device in the
+  variant's input shardings (no host batch transfer inside the call);
+* `hlo`: instruction counts by opcode of the compiled (optimised) program and its
+  `memory_analysis()`; `hlo_diff_vs_unsharded` lists the opcodes whose counts differ, so one
+  run says whether the GPU compiled a different program for the mesh;
+* variant `dp_no_in`: the DP program jitted without `in_shardings` (input shardings taken
+  from the committed state and a pre-placed batch), which isolates explicit `in_shardings`.
+
+`--hlo-dir DIR` also writes each variant's optimised HLO text (gzip) there. Models: the nav
 world model at `--preset` with 16 compact tokens (vocabulary 64,000) on token batches, and
 (with `--models wm tok`) the target tokenizer at `--preset` on u8 images, both at the
 trainers' default batch of 64 and their AdamW + schedule; random data.
@@ -25,7 +39,11 @@ from __future__ import annotations
 
 import argparse
 import ast
+import collections
 import functools
+import gzip
+import os
+import re
 import statistics
 import time
 
@@ -42,13 +60,15 @@ from wmplan.tokenizers import registry as tok_registry  # noqa: E402
 from wmplan.train import loop  # noqa: E402
 from wmplan.train.optim import make_optimizer  # noqa: E402
 from wmplan.train.runs import optim_config  # noqa: E402
-from wmplan.train.sharding import make_mesh  # noqa: E402
+from wmplan.train.sharding import batch_shardings, make_mesh, replicated  # noqa: E402
 from wmplan.train.state import TrainState  # noqa: E402
 from wmplan.train.tokenizer import TokenizerRun  # noqa: E402
 from wmplan.train.world_model import WorldModelRun  # noqa: E402
 from wmplan.world_models import registry as wm_registry  # noqa: E402
 
 VARIANTS = {"unsharded": (False, False), "dp": (True, False), "fsdp": (True, True)}
+DIAGNOSTIC = ("dp_no_in",)  # timed and reported, but not part of the goal
+_OPCODE = re.compile(r"^\s*(?:ROOT\s+)?%?\S+\s*=\s*.*?\s([a-z][\w-]*)\(", re.M)
 COMPACT = {"num_tokens": 16, "vocab_size": 64000, "levels": (8, 8, 8, 5, 5, 5)}
 
 
@@ -99,34 +119,89 @@ def _programs(init_fn, loss_fn, optim, data) -> dict:
         compiled, put, _ = loop._compile_step(step_fn, abstract, shardings, data, mesh)
         out[variant] = {"state": state, "compiled": compiled, "put": put, "times": []}
         out[variant]["compile_s"] = time.perf_counter() - t0
+        out[variant]["in_batch"] = batch_shardings(data, mesh) if sharded else None
+        if variant == "dp":  # the same program without explicit in_shardings
+            in_batch = out[variant]["in_batch"]
+            jitted = jax.jit(step_fn, donate_argnums=0, out_shardings=(shardings, replicated(mesh)))
+            state = jax.jit(lambda s: jax.tree.map(jnp.copy, s), out_shardings=shardings)(state0)
+            batch = jax.device_put(data, in_batch)
+            t0 = time.perf_counter()
+            compiled = jitted.lower(state, batch).compile()
+            out["dp_no_in"] = {
+                "state": state,
+                "compiled": compiled,
+                "put": functools.partial(jax.device_put, device=in_batch),
+                "times": [],
+                "compile_s": time.perf_counter() - t0,
+                "in_batch": in_batch,
+            }
     return out
 
 
+def hlo_summary(compiled) -> dict:
+    """Instruction counts by opcode of a compiled program and its memory analysis (bytes)."""
+    text = compiled.as_text() or ""
+    ops = collections.Counter(_OPCODE.findall(text))
+    summary = {"instructions": int(sum(ops.values())), "ops": dict(sorted(ops.items()))}
+    try:
+        m = compiled.memory_analysis()
+        summary["memory"] = {
+            k: int(getattr(m, f"{k}_size_in_bytes"))
+            for k in ("argument", "output", "alias", "temp", "generated_code")
+        }
+    except Exception as e:  # not every backend implements it
+        summary["memory"] = {"error": f"{type(e).__name__}: {e}"}
+    return summary
+
+
+def hlo_diff(a: dict, b: dict) -> dict:
+    """`{opcode: [count in a, count in b]}` for every opcode whose counts differ."""
+    keys = sorted(set(a["ops"]) | set(b["ops"]))
+    return {k: [a["ops"].get(k, 0), b["ops"].get(k, 0)] for k in keys
+            if a["ops"].get(k, 0) != b["ops"].get(k, 0)}  # fmt: skip
+
+
 def bench(
-    name: str, preset: str, batch: int, repeats: int, warmup: int, overrides: dict | None = None
+    name: str,
+    preset: str,
+    batch: int,
+    repeats: int,
+    warmup: int,
+    overrides: dict | None = None,
+    hlo_dir: str | None = None,
 ) -> dict:
     rng = np.random.default_rng(0)
     init_fn, loss_fn, optim, data = _model(name, preset, batch, rng, overrides or {})
     runs = _programs(init_fn, loss_fn, optim, data)
+    for r in runs.values():
+        r["dispatch"], r["device_times"] = [], []
+        place = r["in_batch"] or jax.local_devices()[0]
+        r["device_batch"] = jax.block_until_ready(jax.device_put(data, place))
 
-    def update(r):
-        r["state"], metrics = r["compiled"](r["state"], r["put"](data))
+    def update(r, batch=None):
+        t0 = time.perf_counter()
+        r["state"], metrics = r["compiled"](r["state"], r["put"](data) if batch is None else batch)
+        t1 = time.perf_counter()
         jax.block_until_ready((r["state"], metrics))
+        return t1 - t0, time.perf_counter() - t0
 
     for _ in range(warmup):
         for r in runs.values():
             update(r)
+            update(r, r["device_batch"])
     for _ in range(repeats):
         for r in runs.values():  # interleaved: drift hits every variant alike
-            t0 = time.perf_counter()
-            update(r)
-            r["times"].append(time.perf_counter() - t0)
+            dispatch, total = update(r)
+            r["times"].append(total)
+            r["dispatch"].append(dispatch)
+            r["device_times"].append(update(r, r["device_batch"])[1])
     out = {
         "model": "nav world model" if name == "wm" else "target tokenizer",
         "preset": preset,
         "batch": batch,
         "params": int(sum(x.size for x in jax.tree.leaves(runs["unsharded"]["state"].params))),
     }
+    hlo = {}
     for variant, r in runs.items():
         t = r["times"]
         out[variant] = {
@@ -135,8 +210,24 @@ def bench(
             "max_ms": max(t) * 1e3,
             "compile_s": r["compile_s"],
         }
+        hlo[variant] = hlo_summary(r["compiled"])
+        if hlo_dir:
+            os.makedirs(hlo_dir, exist_ok=True)
+            path = os.path.join(hlo_dir, f"{name}_{preset}_{variant}.hlo.txt.gz")
+            with gzip.open(path, "wt") as f:
+                f.write(r["compiled"].as_text() or "")
     base = out["unsharded"]["median_ms"]
     out["overhead_pct"] = {v: 100 * (out[v]["median_ms"] / base - 1) for v in ("dp", "fsdp")}
+    out["diagnosis"] = {
+        v: {
+            "dispatch_ms": statistics.median(r["dispatch"]) * 1e3,
+            "device_batch_ms": statistics.median(r["device_times"]) * 1e3,
+            "hlo": hlo[v],
+            "hlo_diff_vs_unsharded": hlo_diff(hlo["unsharded"], hlo[v]),
+        }
+        for v, r in runs.items()
+    }
+    out["diagnosis"]["dp_no_in_overhead_pct"] = 100 * (out["dp_no_in"]["median_ms"] / base - 1)
     out["within_5pct"] = all(p <= 5.0 for p in out["overhead_pct"].values())
     return out
 
@@ -155,6 +246,7 @@ def main(argv=None):
         metavar="KEY=VALUE",
         help="override a world-model config field, e.g. --set depth=1",
     )
+    p.add_argument("--hlo-dir", default=None, help="write each variant's optimised HLO (gzip)")
     p.add_argument("--out", default=None)
     args = p.parse_args(argv)
     overrides = {}
@@ -166,7 +258,7 @@ def main(argv=None):
     print(f"{'model':18s} {'preset':6s} {'unsharded ms':>12s} {'dp ms':>8s} {'fsdp ms':>8s} "
           f"{'dp %':>6s} {'fsdp %':>6s}")  # fmt: skip
     for name in args.models:
-        r = bench(name, args.preset, args.batch, args.repeats, args.warmup, overrides)
+        r = bench(name, args.preset, args.batch, args.repeats, args.warmup, overrides, args.hlo_dir)
         report["results"].append(r)
         o = r["overhead_pct"]
         print(
@@ -175,6 +267,15 @@ def main(argv=None):
             f"{o['dp']:+6.1f} {o['fsdp']:+6.1f}",
             flush=True,
         )
+        for v, d in r["diagnosis"].items():
+            if isinstance(d, dict):
+                print(
+                    f"  {v:10s} dispatch {d['dispatch_ms']:7.3f} ms, device batch "
+                    f"{d['device_batch_ms']:8.3f} ms, {d['hlo']['instructions']} HLO "
+                    f"instructions, differs from unsharded in {d['hlo_diff_vs_unsharded']}",
+                    flush=True,
+                )
+        print(f"  dp without in_shardings: {r['diagnosis']['dp_no_in_overhead_pct']:+.1f} %")
         write_report(report, args.out)  # partial results survive a timeout
     report["within_5pct"] = all(r["within_5pct"] for r in report["results"])
     write_report(report, args.out)
