@@ -18,7 +18,7 @@ def _positive(x) -> bool:
     return isinstance(x, int | float) and math.isfinite(x) and x > 0
 
 
-def test_planning_benchmark_smoke(tmp_path):
+def test_planning_benchmark_smoke(tmp_path, capsys):
     out = tmp_path / "planning.json"
     sizes = ["--population", str(_P), "--elites", "2", "--rollouts", str(_M), "--horizon", "2"]
     closed = ["--closed-loop-episodes", "3", "--closed-loop-steps", "2", "--closed-loop-chunk"]
@@ -47,6 +47,11 @@ def test_planning_benchmark_smoke(tmp_path):
     c = report["closed_loop"]
     assert (c["episodes"], c["episodes_run"], c["chunk"], c["chunks"]) == (3, 4, 2, 2)
     assert c["steps"] == 2 and c["chunk_halved_from"] == [] and not c["stopped_early"]
+    assert c["planned_chunks"] == 2 and c["partial"] is False
+    assert math.isclose(c["wall_s_per_chunk"], c["wall_s"] / 2)
+    log = capsys.readouterr().out  # progress after the compile and each chunk but the last
+    assert "closed loop: compiled + first chunk of 2 episodes" in log
+    assert "closed loop: chunk 1/2" in log and "chunk 2/2" not in log
     assert c["meets_goal"] is None  # fewer than 1,000 episodes: no verdict
     for name in ("compile_s", "wall_s", "episodes_per_s", "acts_per_s"):
         assert _positive(c[name]), name

@@ -5,15 +5,18 @@ jitted call (the chunk is halved on an out-of-memory error). The first chunk com
 time, which includes one chunk's run, is `compile_s`); then all E episodes run as
 ceil(E / chunk) calls, timed together: wall time, episodes/s and acts/s. No further chunk
 starts after `--closed-loop-max-s` (then `stopped_early`, and the rate is over the chunks
-that ran). Memory grows linearly with the chunk: XLA's CPU memory analysis of the `small`
-8-token, T = 32 program puts its temporaries at ~1 GB an episode with the full head
-([240, 8, 64,000] f32 logits per unmasking iteration) and ~0.4 GB with the factorised one,
-so the default chunk of 32 fits an 80 GB card with either.
+that ran). `progress(summary)`, if given, is called after the compile and after every chunk
+with the summary so far (`planning.run` prints it and rewrites the JSON, so a run killed
+mid-way keeps its per-chunk rate). Memory grows linearly with the chunk: XLA's CPU memory
+analysis of the `small` 8-token, T = 32 program puts its temporaries at ~1 GB an episode
+with the full head ([240, 8, 64,000] f32 logits per unmasking iteration) and ~0.4 GB with
+the factorised one, so the default chunk of 32 fits an 80 GB card with either.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import jax
 import numpy as np
@@ -31,7 +34,9 @@ def is_oom(e: Exception) -> bool:
     return "RESOURCE_EXHAUSTED" in text or "out of memory" in text.lower()
 
 
-def bench_closed_loop(args, agent_config, options) -> dict:
+def bench_closed_loop(
+    args, agent_config, options, progress: Callable[[dict], None] | None = None
+) -> dict:
     """E episodes x T steps of closed-loop MPC on held-out nav layouts (module docstring)."""
     spec = ModelSpec(
         size=args.closed_loop_preset,
@@ -63,21 +68,7 @@ def bench_closed_loop(args, agent_config, options) -> dict:
             halved.append(chunk)
             chunk //= 2
     planned = -(-episodes // chunk)
-    outs, t0 = [], time.perf_counter()
-    for i in range(planned):
-        outs.append(jax.block_until_ready(run(jax.random.fold_in(key, i))))
-        if 0 < args.closed_loop_max_s < time.perf_counter() - t0:
-            break  # out of time: the rate so far is still a measurement
-    wall = time.perf_counter() - t0
-    success = np.concatenate([np.asarray(o["success"]) for o in outs])
-    nonfinite = np.concatenate([np.asarray(o["all_nonfinite"]) for o in outs])
-    chunks = len(outs)
-    run_episodes = chunks * chunk
-    if run_episodes >= GOAL_EPISODES:
-        meets_goal = wall <= GOAL_WALL_S
-    else:  # stopped early after the goal's time: not met; too few episodes asked: unknown
-        meets_goal = False if chunks < planned and wall > GOAL_WALL_S else None
-    return {
+    head = {
         "preset": spec.size,
         "tokenizer": m.kind,
         "tokens": spec.tokens,
@@ -87,14 +78,43 @@ def bench_closed_loop(args, agent_config, options) -> dict:
         "rollouts": agent_config.rollouts,
         "horizon": agent_config.horizon,
         "episodes": episodes,
-        "episodes_run": run_episodes,  # whole chunks: >= episodes unless stopped early
         "steps": steps,
         "chunk": chunk,
-        "chunks": chunks,
-        "stopped_early": chunks < planned,  # --closed-loop-max-s reached
+        "planned_chunks": planned,
         "chunk_halved_from": halved,  # chunk sizes that ran out of memory
         "compile_s": compile_s,  # first chunk: compile + one chunk's run
+    }
+    if progress is not None:
+        progress({**head, "chunks": 0})
+    outs, t0 = [], time.perf_counter()
+    for i in range(planned):
+        outs.append(jax.block_until_ready(run(jax.random.fold_in(key, i))))
+        wall = time.perf_counter() - t0
+        if progress is not None and len(outs) < planned:
+            progress(_summary(head, outs, wall, planned))
+        if 0 < args.closed_loop_max_s < wall:
+            break  # out of time: the rate so far is still a measurement
+    return _summary(head, outs, time.perf_counter() - t0, planned)
+
+
+def _summary(head: dict, outs: list, wall: float, planned: int) -> dict:
+    """The closed-loop record after `len(outs)` chunks in `wall` seconds."""
+    chunk, steps = head["chunk"], head["steps"]
+    success = np.concatenate([np.asarray(o["success"]) for o in outs])
+    nonfinite = np.concatenate([np.asarray(o["all_nonfinite"]) for o in outs])
+    chunks = len(outs)
+    run_episodes = chunks * chunk
+    if run_episodes >= GOAL_EPISODES:
+        meets_goal = wall <= GOAL_WALL_S
+    else:  # stopped early after the goal's time: not met; too few episodes asked: unknown
+        meets_goal = False if chunks < planned and wall > GOAL_WALL_S else None
+    return {
+        **head,
+        "episodes_run": run_episodes,  # whole chunks: >= episodes unless stopped early
+        "chunks": chunks,
+        "stopped_early": chunks < planned,  # --closed-loop-max-s reached (or still running)
         "wall_s": wall,
+        "wall_s_per_chunk": wall / chunks,
         "episodes_per_s": run_episodes / wall,
         "acts_per_s": run_episodes * steps / wall,
         "wall_s_per_1000_episodes": wall * GOAL_EPISODES / run_episodes,

@@ -350,8 +350,21 @@ def run(args) -> dict:
                 jax.clear_caches()
     if args.closed_loop_episodes > 0:
         cfg = plan_spec(args, model_spec(args, "small", 8, "full"), args.closed_loop_cost)
-        c = closed_loop.bench_closed_loop(args, cfg.agent_config(), st.options)
-        report["closed_loop"] = c
+
+        def progress(summary: dict) -> None:  # a run killed mid-way keeps its rate so far
+            report["closed_loop"] = {**summary, "partial": True}
+            timing.write_json(report, json_path)
+            if summary["chunks"] == 0:
+                print(f"closed loop: compiled + first chunk of {summary['chunk']} episodes in "
+                      f"{summary['compile_s']:.1f} s", flush=True)  # fmt: skip
+            else:
+                print(f"closed loop: chunk {summary['chunks']}/{summary['planned_chunks']}, "
+                      f"{summary['wall_s']:.1f} s, {summary['wall_s_per_chunk']:.2f} s a chunk",
+                      flush=True)  # fmt: skip
+
+        print(f"closed loop: {args.closed_loop_episodes} episodes, compiling", flush=True)
+        c = closed_loop.bench_closed_loop(args, cfg.agent_config(), st.options, progress)
+        report["closed_loop"] = {**c, "partial": False}
         print(
             f"closed loop: {c['episodes_run']} episodes x {c['steps']} steps "
             f"({c['preset']}, {c['tokens']} tokens, {c['cost']}, chunk {c['chunk']}): "
