@@ -73,3 +73,20 @@ def test_repeats_budget_and_tokenizer_spec():
         config = tok_registry.make_config(kind, preset, **overrides)  # validates the levels
         assert kind == "target" and config.grid == grid, (preset, tokens)
     assert models.tokenizer_spec("paper", 64, "float32")[1]["channel_mult"] == (1, 1, 2, 2, 4, 4)
+
+
+def test_attention_flag_reaches_the_world_model():
+    from wmplan.bench import cli, planning
+
+    args = cli.parser("planning").parse_args(["--dtype", "bfloat16", "--attention", "cudnn"])
+    spec = planning.model_spec(args, "small", 8, "factorized")
+    assert spec.attention == "cudnn" and spec.world_model_overrides()["attention"] == "cudnn"
+    kind, tok = models.build_tokenizer(spec)
+    wm = models.build_world_model(spec, tok)
+    assert (wm.config.attention, wm.net.attention, wm.config.dtype) == (
+        "cudnn",
+        "cudnn",
+        "bfloat16",
+    )
+    default = cli.parser("planning").parse_args([])
+    assert planning.model_spec(default, "small", 8, "full").attention == "xla"

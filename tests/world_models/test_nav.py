@@ -124,12 +124,36 @@ def test_presets_and_config_validation():
         (dict(mask_method="exp"), "NavConfig.mask_method"),
         (dict(dtype="float16"), "NavConfig.dtype"),
         (dict(temperature=-1.0), "NavConfig.temperature"),
+        (dict(attention="flash"), "NavConfig.attention"),
+        (dict(attention="cudnn"), 'attention="cudnn" needs dtype="bfloat16"'),
     ]
     for overrides, match in bad:
         with pytest.raises(ValueError, match=match):
             nav.preset("tiny", **overrides)
     with pytest.raises(ValueError, match="preset"):
         nav.preset("huge")
+
+
+def test_attention_implementation_reaches_every_block():
+    """`attention` picks the kernels of both attentions of every block, not the parameters:
+    the cuDNN model binds the XLA model's parameters, and tracing it on a machine without
+    cuDNN fails in JAX's cuDNN attention (so the choice reaches the kernels)."""
+    assert nav.preset("tiny").attention == "xla"
+    xla = nav.NavWorldModel(nav.preset("tiny", dtype="bfloat16"))
+    cudnn = nav.NavWorldModel(nav.preset("tiny", dtype="bfloat16", attention="cudnn"))
+    assert (xla.net.attention, cudnn.net.attention) == ("xla", "cudnn")
+    variables = {"params": xla.init(jax.random.key(0))}
+    blocks = cudnn.net.bind(variables).blocks
+    assert len(blocks) == 2 and all(b.attention == "cudnn" for b in blocks)
+    assert all(b.self_attn.implementation == "cudnn" for b in blocks)
+    history = jnp.zeros((1, xla.context, xla.num_tokens), jnp.int32)
+    tokens = jnp.full((1, xla.num_tokens), xla.mask_id, jnp.int32)
+    action, rel_time = jnp.zeros((1, xla.action_dim)), jnp.zeros((1,))
+    args = (history, tokens, action, rel_time)
+    jax.eval_shape(lambda v: xla.net.apply(v, *args), variables)  # XLA: traces on a CPU
+    if jax.default_backend() == "cpu":
+        with pytest.raises(RuntimeError, match="cuDNN"):
+            jax.eval_shape(lambda v: cudnn.net.apply(v, *args), variables)
 
 
 # -- shapes, cache, sensitivity ------------------------------------------------------------------

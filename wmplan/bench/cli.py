@@ -59,6 +59,12 @@ def _plan(p: argparse.ArgumentParser, *, sizes_nargs: str) -> None:
     p.add_argument("--tokens", nargs="+", type=int, default=[8, 16, 64, 256])
     p.add_argument("--heads", nargs="+", choices=["full", "factorized"], default=["full"])
     p.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32")
+    p.add_argument(
+        "--attention",
+        choices=["xla", "cudnn"],
+        default="xla",
+        help="the world model's attention kernels (cudnn: NVIDIA GPUs, needs --dtype bfloat16)",
+    )
     p.add_argument("--costs", nargs="+", choices=["latent", "pixel"], default=["latent", "pixel"])
     p.add_argument("--parametrization", default="straight_line")
     p.add_argument("--population", type=int, default=80)

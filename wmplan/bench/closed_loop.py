@@ -46,6 +46,7 @@ def bench_closed_loop(
         wm_steps=args.wm_steps,
         steps_cap=args.wm_steps_cap or None,
         tokenizer_preset=args.tokenizer_preset,
+        attention=getattr(args, "attention", "xla"),
     )
     m = build(spec, args.seed)
     agent = Agent(m.tok, m.tok_params, m.wm, m.wm_params, agent_config, compiler_options=options)

@@ -86,6 +86,7 @@ class ModelSpec:
     wm_steps: int | None = None
     steps_cap: int | None = 16
     tokenizer_preset: str | None = None
+    attention: str = "xla"  # the world model's NavConfig.attention ("xla" | "cudnn")
 
     def __post_init__(self):
         if self.size not in WM_SIZES:
@@ -96,8 +97,9 @@ class ModelSpec:
         return self.tokenizer_preset or WM_SIZES[self.size][2]
 
     def world_model_overrides(self) -> dict[str, Any]:
-        """NavConfig overrides: the size's, head, dtype and the unmasking steps."""
+        """NavConfig overrides: the size's, head, dtype, attention and the unmasking steps."""
         overrides = {**WM_SIZES[self.size][1], "head": self.head, "dtype": self.dtype}
+        overrides["attention"] = self.attention
         if self.wm_steps is not None:
             overrides["decode_steps"] = self.wm_steps
         elif self.steps_cap is not None and self.tokens // 2 > self.steps_cap:
@@ -130,6 +132,7 @@ class Models:
             "image_size": int(self.tok.image_size),
             "head": wm_cfg.head,
             "dtype": wm_cfg.dtype,
+            "attention": wm_cfg.attention,
             "depth": wm_cfg.depth,
             "dim": wm_cfg.dim,
             "heads": wm_cfg.heads,

@@ -297,6 +297,7 @@ def model_spec(args, size: str, tokens: int, head: str, **changes) -> ModelSpec:
         wm_steps=args.wm_steps,
         steps_cap=args.wm_steps_cap or None,
         tokenizer_preset=args.tokenizer_preset,
+        attention=getattr(args, "attention", "xla"),
     )
     return dataclasses.replace(spec, **changes)
 

@@ -46,9 +46,8 @@ def _num(x: float | None, fmt: str) -> str:
 
 
 def line(r: dict) -> str:
-    lead = (
-        f"{r['size']:6s} {r['tokens']:4d} {str(r['tokenizer']):7s} {r['head']:10s} {r['cost']:6s}"
-    )
+    head = r["head"] + ("+cudnn" if r.get("attention") == "cudnn" else "")
+    lead = f"{r['size']:6s} {r['tokens']:4d} {str(r['tokenizer']):7s} {head:10s} {r['cost']:6s}"
     if r["error"]:
         return f"{lead} error: {r['error'][:200]}"
     a, p = r["act"], r["parts"] or {}

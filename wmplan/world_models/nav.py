@@ -109,6 +109,7 @@ class NavWorldModel:
             num_heads=config.heads,
             mlp_dim=config.mlp_dim,
             dtype=jnp.dtype(config.dtype),
+            attention=config.attention,
         )
 
     # -- static facts ------------------------------------------------------------------------

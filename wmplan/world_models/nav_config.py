@@ -16,6 +16,7 @@ from wmplan.world_models.fsq_head import HEADS as HEADS
 
 PRESETS = ("tiny", "small", "paper")
 _DTYPES = ("float32", "bfloat16")
+_ATTENTION = ("xla", "cudnn")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -38,6 +39,8 @@ class NavConfig:
         see `num_decode_steps`.
       temperature, choice_temperature: decoding defaults (see `maskgit.decode`).
       dtype: compute dtype "float32" | "bfloat16" (parameters and logits stay float32).
+      attention: "xla" (every backend) or "cudnn" (cuDNN fused attention on NVIDIA GPUs, for
+        the self- and cross-attention; needs dtype "bfloat16"). Same parameters either way.
     """
 
     num_tokens: int = 16
@@ -58,6 +61,7 @@ class NavConfig:
     temperature: float = 1.0
     choice_temperature: float = 4.5
     dtype: str = "float32"
+    attention: str = "xla"
 
     def __post_init__(self):
         ints = ("num_tokens", "vocab_size", "context", "action_dim", "depth", "dim", "mlp_dim")
@@ -100,6 +104,15 @@ class NavConfig:
                 raise ValueError(f"NavConfig.{name} must be a float >= 0; got {value!r}")
         if self.dtype not in _DTYPES:
             raise ValueError(f"NavConfig.dtype must be one of {_DTYPES}; got {self.dtype!r}")
+        if self.attention not in _ATTENTION:
+            raise ValueError(
+                f"NavConfig.attention must be one of {_ATTENTION}; got {self.attention!r}"
+            )
+        if self.attention == "cudnn" and self.dtype != "bfloat16":
+            raise ValueError(
+                'NavConfig.attention="cudnn" needs dtype="bfloat16" (cuDNN fused attention '
+                f"takes half-precision inputs); got dtype={self.dtype!r}"
+            )
 
     @property
     def num_decode_steps(self) -> int:

@@ -37,7 +37,9 @@ class HistoryCache:
     v: jax.Array  # f32/bf16 [L, Bh, S, H, Dh]
 
 
-def _cross_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
+def _cross_attention(
+    q: jax.Array, k: jax.Array, v: jax.Array, implementation: str | None = None
+) -> jax.Array:
     """q [Bq, T, H, Dh] to k, v [Bk, S, H, Dh] with Bq = Bk * M (row b * M + m reads row b).
 
     The M query rows that share a history are folded into the query axis, [Bk, M * T, ...]:
@@ -46,8 +48,9 @@ def _cross_attention(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
     bq, t, h, d = q.shape
     bk = k.shape[0]
     if bq == bk:
-        return dot_product_attention(q, k, v)
-    out = dot_product_attention(q.reshape(bk, (bq // bk) * t, h, d), k, v)
+        return dot_product_attention(q, k, v, implementation=implementation)
+    q = q.reshape(bk, (bq // bk) * t, h, d)
+    out = dot_product_attention(q, k, v, implementation=implementation)
     return out.reshape(bq, t, h, d)
 
 
@@ -62,13 +65,14 @@ class CDiTBlock(nn.Module):
     num_heads: int
     mlp_dim: int
     dtype: Any = jnp.float32
+    attention: str = "xla"  # `dot_product_attention`'s implementation: "xla" | "cudnn"
 
     def setup(self):
         hd = self.dim // self.num_heads
         dense = dict(dtype=self.dtype, kernel_init=_dense_init)
         self.modulation = AdaLNModulation(9, self.dim, self.dtype)
         self.norm = nn.LayerNorm(use_scale=False, use_bias=False, dtype=self.dtype)
-        self.self_attn = Attention(self.num_heads, dtype=self.dtype)
+        self.self_attn = Attention(self.num_heads, dtype=self.dtype, implementation=self.attention)
         self.cross_query = nn.DenseGeneral((self.num_heads, hd), **dense)
         self.history_norm = nn.LayerNorm(dtype=self.dtype)
         self.history_proj = nn.DenseGeneral((2, self.num_heads, hd), **dense)
@@ -83,7 +87,7 @@ class CDiTBlock(nn.Module):
         s_sa, c_sa, g_sa, s_ca, c_ca, g_ca, s_ff, c_ff, g_ff = self.modulation(cond)
         x = x + g_sa * self.self_attn(modulate(self.norm(x), s_sa, c_sa))
         q = self.cross_query(modulate(self.norm(x), s_ca, c_ca))  # [B, N, H, Dh]
-        x = x + g_ca * self.cross_out(_cross_attention(q, k, v))
+        x = x + g_ca * self.cross_out(_cross_attention(q, k, v, self.attention))
         return x + g_ff * self.mlp(modulate(self.norm(x), s_ff, c_ff))
 
 
@@ -103,6 +107,7 @@ class NavCDiT(nn.Module):
     num_heads: int
     mlp_dim: int
     dtype: Any = jnp.float32
+    attention: str = "xla"
 
     def setup(self):
         dim, dtype = self.dim, self.dtype
@@ -113,7 +118,8 @@ class NavCDiT(nn.Module):
         self.action_embed = Mlp(dim, dim, dtype=dtype)
         self.time_embed = Mlp(dim, dim, dtype=dtype)
         self.blocks = [
-            CDiTBlock(dim, self.num_heads, self.mlp_dim, dtype) for _ in range(self.depth)
+            CDiTBlock(dim, self.num_heads, self.mlp_dim, dtype, self.attention)
+            for _ in range(self.depth)
         ]
         self.final_modulation = AdaLNModulation(2, dim, dtype)
         self.final_norm = nn.LayerNorm(use_scale=False, use_bias=False, dtype=dtype)
