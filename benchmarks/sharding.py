@@ -107,34 +107,40 @@ def _programs(init_fn, loss_fn, optim, data) -> dict:
 
     decay = optim.ema_decay if optim.ema_decay is not None else 0.0
     step_fn = functools.partial(loop.train_step, tx=tx, loss_fn=loss_fn, ema_decay=decay)
+
+    def copy(state, shardings):  # fresh buffers: each variant donates its own
+        return jax.jit(lambda s: jax.tree.map(jnp.copy, s), out_shardings=shardings)(state)
+
     state0, out = None, {}
     for variant, (sharded, fsdp) in VARIANTS.items():
         mesh = make_mesh(1) if sharded else None
         abstract, shardings = loop._abstract_state(init_state, keys, mesh, fsdp)
         if state0 is None:
             state0 = state = jax.jit(init_state, out_shardings=shardings)(*keys)
-        else:  # fresh buffers: each variant donates its own
-            state = jax.jit(lambda s: jax.tree.map(jnp.copy, s), out_shardings=shardings)(state0)
+        else:
+            state = copy(state0, shardings)
         t0 = time.perf_counter()
         compiled, put, _ = loop._compile_step(step_fn, abstract, shardings, data, mesh)
         out[variant] = {"state": state, "compiled": compiled, "put": put, "times": []}
         out[variant]["compile_s"] = time.perf_counter() - t0
         out[variant]["in_batch"] = batch_shardings(data, mesh) if sharded else None
-        if variant == "dp":  # the same program without explicit in_shardings
-            in_batch = out[variant]["in_batch"]
-            jitted = jax.jit(step_fn, donate_argnums=0, out_shardings=(shardings, replicated(mesh)))
-            state = jax.jit(lambda s: jax.tree.map(jnp.copy, s), out_shardings=shardings)(state0)
-            batch = jax.device_put(data, in_batch)
-            t0 = time.perf_counter()
-            compiled = jitted.lower(state, batch).compile()
-            out["dp_no_in"] = {
-                "state": state,
-                "compiled": compiled,
-                "put": functools.partial(jax.device_put, device=in_batch),
-                "times": [],
-                "compile_s": time.perf_counter() - t0,
-                "in_batch": in_batch,
-            }
+
+    # DP without explicit in_shardings: taken from the committed state and a placed batch.
+    mesh = make_mesh(1)
+    _, shardings = loop._abstract_state(init_state, keys, mesh, False)
+    in_batch = out["dp"]["in_batch"]
+    state = copy(state0, shardings)
+    jitted = jax.jit(step_fn, donate_argnums=0, out_shardings=(shardings, replicated(mesh)))
+    t0 = time.perf_counter()
+    compiled = jitted.lower(state, jax.device_put(data, in_batch)).compile()
+    out["dp_no_in"] = {
+        "state": state,
+        "compiled": compiled,
+        "put": functools.partial(jax.device_put, device=in_batch),
+        "times": [],
+        "compile_s": time.perf_counter() - t0,
+        "in_batch": in_batch,
+    }
     return out
 
 
