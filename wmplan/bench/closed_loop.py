@@ -35,19 +35,14 @@ def is_oom(e: Exception) -> bool:
 
 
 def bench_closed_loop(
-    args, agent_config, options, progress: Callable[[dict], None] | None = None
+    spec: ModelSpec,
+    args,
+    agent_config,
+    options,
+    progress: Callable[[dict], None] | None = None,
 ) -> dict:
-    """E episodes x T steps of closed-loop MPC on held-out nav layouts (module docstring)."""
-    spec = ModelSpec(
-        size=args.closed_loop_preset,
-        tokens=args.closed_loop_tokens,
-        head=args.closed_loop_head,
-        dtype=args.dtype,
-        wm_steps=args.wm_steps,
-        steps_cap=args.wm_steps_cap or None,
-        tokenizer_preset=args.tokenizer_preset,
-        attention=getattr(args, "attention", "xla"),
-    )
+    """E episodes x T steps of closed-loop MPC on held-out nav layouts (module docstring)
+    with the models of `spec` (`planning.model_spec` of the `--closed-loop-*` flags)."""
     m = build(spec, args.seed)
     agent = Agent(m.tok, m.tok_params, m.wm, m.wm_params, agent_config, compiler_options=options)
     env = env_registry.make("nav", image_size=agent.image_size, layout_split="heldout")

@@ -350,7 +350,10 @@ def run(args) -> dict:
                 del m, shared
                 jax.clear_caches()
     if args.closed_loop_episodes > 0:
-        cfg = plan_spec(args, model_spec(args, "small", 8, "full"), args.closed_loop_cost)
+        spec = model_spec(
+            args, args.closed_loop_preset, args.closed_loop_tokens, args.closed_loop_head
+        )
+        cfg = plan_spec(args, spec, args.closed_loop_cost)
 
         def progress(summary: dict) -> None:  # a run killed mid-way keeps its rate so far
             report["closed_loop"] = {**summary, "partial": True}
@@ -364,7 +367,7 @@ def run(args) -> dict:
                       flush=True)  # fmt: skip
 
         print(f"closed loop: {args.closed_loop_episodes} episodes, compiling", flush=True)
-        c = closed_loop.bench_closed_loop(args, cfg.agent_config(), st.options, progress)
+        c = closed_loop.bench_closed_loop(spec, args, cfg.agent_config(), st.options, progress)
         report["closed_loop"] = {**c, "partial": False}
         print(
             f"closed loop: {c['episodes_run']} episodes x {c['steps']} steps "
