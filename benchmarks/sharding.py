@@ -2,9 +2,10 @@
 
 `fit(mesh=None)` and `fit(mesh=make_mesh(1))` compile the same update, but through different
 code: a `SingleDeviceSharding` jit that takes the host batch as it is, against
-`NamedSharding`s on a mesh, a `shard_batch` put of every batch and (FSDP) the sharding rule
-applied to every leaf. This times exactly the program `fit` runs (`loop._compile_step`: the
-AOT-compiled `train_step` with the train state donated, plus the batch put) for each variant:
+`NamedSharding`s on a mesh taken from the arguments, a `shard_batch` put of every batch and
+(FSDP) the sharding rule applied to every leaf. This times exactly the program `fit` runs
+(`loop._compile_step`: the AOT-compiled `train_step` with the train state donated, plus the
+batch put) for each variant:
 
 * `unsharded`: `mesh=None`;
 * `dp`: a 1-device mesh, parameters replicated;
@@ -24,8 +25,9 @@ To tell where an overhead comes from, each variant also records (`diagnosis`):
 * `hlo`: instruction counts by opcode of the compiled (optimised) program and its
   `memory_analysis()`; `hlo_diff_vs_unsharded` lists the opcodes whose counts differ, so one
   run says whether the GPU compiled a different program for the mesh;
-* variant `dp_no_in`: the DP program jitted without `in_shardings` (input shardings taken
-  from the committed state and a pre-placed batch), which isolates explicit `in_shardings`.
+* variant `dp_in_shardings`: the DP program jitted with explicit `in_shardings` and the
+  host batch going into the call as it is (`fit`'s form before 2026-12-22's fix: same
+  program, ~25 % slower on an H100 for the `small` world model), to see the fix in one run.
 
 `--hlo-dir DIR` also writes each variant's optimised HLO text (gzip) there. Models: the nav
 world model at `--preset` with 16 compact tokens (vocabulary 64,000) on token batches, and
@@ -60,14 +62,14 @@ from wmplan.tokenizers import registry as tok_registry  # noqa: E402
 from wmplan.train import loop  # noqa: E402
 from wmplan.train.optim import make_optimizer  # noqa: E402
 from wmplan.train.runs import optim_config  # noqa: E402
-from wmplan.train.sharding import batch_shardings, make_mesh, replicated  # noqa: E402
+from wmplan.train.sharding import batch_shardings, jit_sharded_step, make_mesh  # noqa: E402
 from wmplan.train.state import TrainState  # noqa: E402
 from wmplan.train.tokenizer import TokenizerRun  # noqa: E402
 from wmplan.train.world_model import WorldModelRun  # noqa: E402
 from wmplan.world_models import registry as wm_registry  # noqa: E402
 
 VARIANTS = {"unsharded": (False, False), "dp": (True, False), "fsdp": (True, True)}
-DIAGNOSTIC = ("dp_no_in",)  # timed and reported, but not part of the goal
+DIAGNOSTIC = ("dp_in_shardings",)  # timed and reported, but not part of the goal
 _OPCODE = re.compile(r"^\s*(?:ROOT\s+)?%?\S+\s*=\s*.*?\s([a-z][\w-]*)\(", re.M)
 COMPACT = {"num_tokens": 16, "vocab_size": 64000, "levels": (8, 8, 8, 5, 5, 5)}
 
@@ -122,21 +124,21 @@ def _programs(init_fn, loss_fn, optim, data) -> dict:
         t0 = time.perf_counter()
         compiled, put, _ = loop._compile_step(step_fn, abstract, shardings, data, mesh)
         out[variant] = {"state": state, "compiled": compiled, "put": put, "times": []}
+        out[variant]["abstract"] = abstract
         out[variant]["compile_s"] = time.perf_counter() - t0
         out[variant]["in_batch"] = batch_shardings(data, mesh) if sharded else None
 
-    # DP without explicit in_shardings: taken from the committed state and a placed batch.
+    # DP with explicit in_shardings and the host batch into the call: fit's earlier form.
     mesh = make_mesh(1)
     _, shardings = loop._abstract_state(init_state, keys, mesh, False)
     in_batch = out["dp"]["in_batch"]
-    state = copy(state0, shardings)
-    jitted = jax.jit(step_fn, donate_argnums=0, out_shardings=(shardings, replicated(mesh)))
+    jitted = jit_sharded_step(step_fn, mesh, shardings, in_batch)
     t0 = time.perf_counter()
-    compiled = jitted.lower(state, jax.device_put(data, in_batch)).compile()
-    out["dp_no_in"] = {
-        "state": state,
+    compiled = jitted.lower(out["dp"]["abstract"], data).compile()
+    out["dp_in_shardings"] = {
+        "state": copy(state0, shardings),
         "compiled": compiled,
-        "put": functools.partial(jax.device_put, device=in_batch),
+        "put": lambda b: b,
         "times": [],
         "compile_s": time.perf_counter() - t0,
         "in_batch": in_batch,
@@ -233,7 +235,9 @@ def bench(
         }
         for v, r in runs.items()
     }
-    out["diagnosis"]["dp_no_in_overhead_pct"] = 100 * (out["dp_no_in"]["median_ms"] / base - 1)
+    out["diagnosis"]["dp_in_shardings_overhead_pct"] = 100 * (
+        out["dp_in_shardings"]["median_ms"] / base - 1
+    )
     out["within_5pct"] = all(p <= 5.0 for p in out["overhead_pct"].values())
     return out
 
@@ -281,7 +285,7 @@ def main(argv=None):
                     f"instructions, differs from unsharded in {d['hlo_diff_vs_unsharded']}",
                     flush=True,
                 )
-        print(f"  dp without in_shardings: {r['diagnosis']['dp_no_in_overhead_pct']:+.1f} %")
+        print(f"  dp with in_shardings: {r['diagnosis']['dp_in_shardings_overhead_pct']:+.1f} %")
         write_report(report, args.out)  # partial results survive a timeout
     report["within_5pct"] = all(r["within_5pct"] for r in report["results"])
     write_report(report, args.out)

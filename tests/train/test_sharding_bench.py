@@ -19,7 +19,7 @@ def test_sharding_benchmark_smoke(tmp_path):
     (r,) = report["results"]
     assert r["model"] == "nav world model" and r["batch"] == 2 and r["params"] > 0
     diagnosis = r["diagnosis"]
-    for variant in ("unsharded", "dp", "fsdp", "dp_no_in"):
+    for variant in ("unsharded", "dp", "fsdp", "dp_in_shardings"):
         t = r[variant]
         assert 0 < t["min_ms"] <= t["median_ms"] <= t["max_ms"] and t["compile_s"] >= 0
         d = diagnosis[variant]
@@ -30,7 +30,7 @@ def test_sharding_benchmark_smoke(tmp_path):
         assert text.startswith("HloModule")
     # on the CPU the mesh compiles to the same instructions as no mesh
     assert diagnosis["dp"]["hlo_diff_vs_unsharded"] == {}
-    assert math.isfinite(diagnosis["dp_no_in_overhead_pct"])
+    assert math.isfinite(diagnosis["dp_in_shardings_overhead_pct"])
     assert set(r["overhead_pct"]) == {"dp", "fsdp"}
     assert all(math.isfinite(v) for v in r["overhead_pct"].values())
     assert isinstance(report["within_5pct"], bool)

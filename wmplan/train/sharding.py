@@ -267,23 +267,35 @@ def jit_sharded_step(
     step_fn: Callable[[Any, Any], tuple[Any, Any]],
     mesh: Mesh,
     state_shardings: Any,
-    batch_shardings: Any,
+    batch_shardings: Any = None,
 ) -> Any:
     """`jax.jit` of `step_fn(state, batch) -> (state, metrics)` on the mesh, state donated.
 
     Args:
         step_fn: e.g. `functools.partial(train_step, tx=tx, loss_fn=loss_fn)`.
         mesh: the mesh the shardings live on (metrics come back replicated on it).
-        state_shardings: `state_sharding(abstract_state, mesh, ...)`.
-        batch_shardings: a sharding (or tree of them) for the batch, e.g. `batch_sharding(mesh)`.
+        state_shardings: `state_sharding(abstract_state, mesh, ...)`: the output state's
+            shardings (the input state must come in with the same ones: `shard_state`, or
+            the previous step's output).
+        batch_shardings: `None` (default): no `in_shardings` at all; the call takes the
+            shardings of its arguments (a batch from `shard_batch`, a state already placed).
+            This is what `fit` uses. A sharding (or tree of them, e.g.
+            `batch_shardings(batch, mesh)`): explicit `in_shardings` for state and batch,
+            and the call also takes a host (numpy) batch as it is. Both compile the same
+            program, but on an H100 the explicit form made a `small` nav world-model update
+            ~25 % slower than without a mesh (9.3 -> 11.6 ms, `benchmarks/sharding.py`,
+            variant `dp_in_shardings`), the argument form ~2 %.
 
     Returns:
         The jitted function (lower/compile it with the abstract state and the batch).
     """
+    out_shardings = (state_shardings, replicated(mesh))
+    if batch_shardings is None:
+        return jax.jit(step_fn, out_shardings=out_shardings, donate_argnums=0)
     return jax.jit(
         step_fn,
         in_shardings=(state_shardings, batch_shardings),
-        out_shardings=(state_shardings, replicated(mesh)),
+        out_shardings=out_shardings,
         donate_argnums=0,
     )
 
