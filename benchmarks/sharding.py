@@ -2,7 +2,7 @@
 
 `fit(mesh=None)` and `fit(mesh=make_mesh(1))` compile the same update, but through different
 code: a `SingleDeviceSharding` jit that takes the host batch as it is, against
-`NamedSharding`s on a mesh taken from the arguments, a `shard_batch` put of every batch and
+`NamedSharding` `in_shardings` on a mesh (the call places the host batch by them) and
 (FSDP) the sharding rule applied to every leaf. This times exactly the program `fit` runs
 (`loop._compile_step`: the AOT-compiled `train_step` with the train state donated, plus the
 batch put) for each variant:
@@ -14,7 +14,10 @@ batch put) for each variant:
 Each repeat is one update under `block_until_ready`, the variants interleaved so that clock
 and thermal drift hit them alike; medians (and spread) over `--repeats` after a compile and
 `--warmup` updates, compile time reported separately. The overhead is
-`100 * (median_variant / median_unsharded - 1)`; the issue's goal is <= 5 %.
+`100 * (median_variant / median_unsharded - 1)`; the issue's goal is <= 5 %. Then (`--stream
+N`) each variant runs N updates back to back with one wait at the end, as `fit` does (host
+work for the next update overlaps the device's current one): `stream_ms` an update and
+`stream_overhead_pct`.
 
 To tell where an overhead comes from, each variant also records (`diagnosis`):
 
@@ -25,9 +28,8 @@ To tell where an overhead comes from, each variant also records (`diagnosis`):
 * `hlo`: instruction counts by opcode of the compiled (optimised) program and its
   `memory_analysis()`; `hlo_diff_vs_unsharded` lists the opcodes whose counts differ, so one
   run says whether the GPU compiled a different program for the mesh;
-* variant `dp_in_shardings`: the DP program jitted with explicit `in_shardings` and the
-  host batch going into the call as it is (`fit`'s form before 2026-12-22's fix: same
-  program, ~25 % slower on an H100 for the `small` world model), to see the fix in one run.
+* variant `dp_arg_shardings`: the DP program jitted without `in_shardings` (taken from the
+  placed state and a `shard_batch` batch), the other way to write the sharded step.
 
 `--hlo-dir DIR` also writes each variant's optimised HLO text (gzip) there. Models: the nav
 world model at `--preset` with 16 compact tokens (vocabulary 64,000) on token batches, and
@@ -62,14 +64,14 @@ from wmplan.tokenizers import registry as tok_registry  # noqa: E402
 from wmplan.train import loop  # noqa: E402
 from wmplan.train.optim import make_optimizer  # noqa: E402
 from wmplan.train.runs import optim_config  # noqa: E402
-from wmplan.train.sharding import batch_shardings, jit_sharded_step, make_mesh  # noqa: E402
+from wmplan.train.sharding import batch_shardings, jit_sharded_step, make_mesh, shard_batch  # noqa: E402
 from wmplan.train.state import TrainState  # noqa: E402
 from wmplan.train.tokenizer import TokenizerRun  # noqa: E402
 from wmplan.train.world_model import WorldModelRun  # noqa: E402
 from wmplan.world_models import registry as wm_registry  # noqa: E402
 
 VARIANTS = {"unsharded": (False, False), "dp": (True, False), "fsdp": (True, True)}
-DIAGNOSTIC = ("dp_in_shardings",)  # timed and reported, but not part of the goal
+DIAGNOSTIC = ("dp_arg_shardings",)  # timed and reported, but not part of the goal
 _OPCODE = re.compile(r"^\s*(?:ROOT\s+)?%?\S+\s*=\s*.*?\s([a-z][\w-]*)\(", re.M)
 COMPACT = {"num_tokens": 16, "vocab_size": 64000, "levels": (8, 8, 8, 5, 5, 5)}
 
@@ -128,20 +130,20 @@ def _programs(init_fn, loss_fn, optim, data) -> dict:
         out[variant]["compile_s"] = time.perf_counter() - t0
         out[variant]["in_batch"] = batch_shardings(data, mesh) if sharded else None
 
-    # DP with explicit in_shardings and the host batch into the call: fit's earlier form.
+    # DP without in_shardings (taken from the placed state and a `shard_batch` batch).
     mesh = make_mesh(1)
     _, shardings = loop._abstract_state(init_state, keys, mesh, False)
-    in_batch = out["dp"]["in_batch"]
-    jitted = jit_sharded_step(step_fn, mesh, shardings, in_batch)
+    jitted = jit_sharded_step(step_fn, mesh, shardings)
+    put = functools.partial(shard_batch, mesh=mesh)
     t0 = time.perf_counter()
-    compiled = jitted.lower(out["dp"]["abstract"], data).compile()
-    out["dp_in_shardings"] = {
+    compiled = jitted.lower(out["dp"]["abstract"], put(data)).compile()
+    out["dp_arg_shardings"] = {
         "state": copy(state0, shardings),
         "compiled": compiled,
-        "put": lambda b: b,
+        "put": put,
         "times": [],
         "compile_s": time.perf_counter() - t0,
-        "in_batch": in_batch,
+        "in_batch": out["dp"]["in_batch"],
     }
     return out
 
@@ -177,6 +179,7 @@ def bench(
     warmup: int,
     overrides: dict | None = None,
     hlo_dir: str | None = None,
+    stream: int = 0,
 ) -> dict:
     rng = np.random.default_rng(0)
     init_fn, loss_fn, optim, data = _model(name, preset, batch, rng, overrides or {})
@@ -203,6 +206,16 @@ def bench(
             r["times"].append(total)
             r["dispatch"].append(dispatch)
             r["device_times"].append(update(r, r["device_batch"])[1])
+
+    def streamed_ms(r):  # as fit runs: back to back, one wait at the end
+        t0 = time.perf_counter()
+        for _ in range(stream):
+            r["state"], metrics = r["compiled"](r["state"], r["put"](data))
+        jax.block_until_ready((r["state"], metrics))
+        return (time.perf_counter() - t0) / stream * 1e3
+
+    for r in runs.values():
+        r["stream_ms"] = streamed_ms(r) if stream else None
     out = {
         "model": "nav world model" if name == "wm" else "target tokenizer",
         "preset": preset,
@@ -217,6 +230,7 @@ def bench(
             "min_ms": min(t) * 1e3,
             "max_ms": max(t) * 1e3,
             "compile_s": r["compile_s"],
+            "stream_ms": r["stream_ms"],
         }
         hlo[variant] = hlo_summary(r["compiled"])
         if hlo_dir:
@@ -235,9 +249,14 @@ def bench(
         }
         for v, r in runs.items()
     }
-    out["diagnosis"]["dp_in_shardings_overhead_pct"] = 100 * (
-        out["dp_in_shardings"]["median_ms"] / base - 1
+    out["diagnosis"]["dp_arg_shardings_overhead_pct"] = 100 * (
+        out["dp_arg_shardings"]["median_ms"] / base - 1
     )
+    if stream:
+        out["stream_overhead_pct"] = {
+            v: 100 * (out[v]["stream_ms"] / out["unsharded"]["stream_ms"] - 1)
+            for v in ("dp", "fsdp", *DIAGNOSTIC)
+        }
     out["within_5pct"] = all(p <= 5.0 for p in out["overhead_pct"].values())
     return out
 
@@ -249,6 +268,12 @@ def main(argv=None):
     p.add_argument("--batch", type=int, default=64, help="the trainers' default batch")
     p.add_argument("--repeats", type=int, default=30, help="timed updates per variant")
     p.add_argument("--warmup", type=int, default=3, help="untimed updates after compile")
+    p.add_argument(
+        "--stream",
+        type=int,
+        default=50,
+        help="then this many updates back to back per variant, one wait at the end (as fit)",
+    )
     p.add_argument(
         "--set",
         action="append",
@@ -268,7 +293,10 @@ def main(argv=None):
     print(f"{'model':18s} {'preset':6s} {'unsharded ms':>12s} {'dp ms':>8s} {'fsdp ms':>8s} "
           f"{'dp %':>6s} {'fsdp %':>6s}")  # fmt: skip
     for name in args.models:
-        r = bench(name, args.preset, args.batch, args.repeats, args.warmup, overrides, args.hlo_dir)
+        r = bench(
+            name, args.preset, args.batch, args.repeats, args.warmup, overrides, args.hlo_dir,
+            args.stream,
+        )  # fmt: skip
         report["results"].append(r)
         o = r["overhead_pct"]
         print(
@@ -285,7 +313,12 @@ def main(argv=None):
                     f"instructions, differs from unsharded in {d['hlo_diff_vs_unsharded']}",
                     flush=True,
                 )
-        print(f"  dp with in_shardings: {r['diagnosis']['dp_in_shardings_overhead_pct']:+.1f} %")
+        print(
+            f"  dp without in_shardings: {r['diagnosis']['dp_arg_shardings_overhead_pct']:+.1f} %"
+        )
+        if args.stream:
+            streamed = ", ".join(f"{v} {p:+.1f} %" for v, p in r["stream_overhead_pct"].items())
+            print(f"  {args.stream} updates back to back: {streamed}", flush=True)
         write_report(report, args.out)  # partial results survive a timeout
     report["within_5pct"] = all(r["within_5pct"] for r in report["results"])
     write_report(report, args.out)

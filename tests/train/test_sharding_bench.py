@@ -14,12 +14,14 @@ def test_sharding_benchmark_smoke(tmp_path):
     argv = ["--models", "wm", "--preset", "tiny", "--set", "depth=1", "--batch", "2"]
     hlo_dir = tmp_path / "hlo"
     argv += ["--hlo-dir", str(hlo_dir)]
-    report = bench.main([*argv, "--repeats", "2", "--warmup", "1", "--out", str(out)])
+    report = bench.main(
+        [*argv, "--repeats", "2", "--warmup", "1", "--stream", "3", "--out", str(out)]
+    )
     assert json.loads(out.read_text()) == report
     (r,) = report["results"]
     assert r["model"] == "nav world model" and r["batch"] == 2 and r["params"] > 0
     diagnosis = r["diagnosis"]
-    for variant in ("unsharded", "dp", "fsdp", "dp_in_shardings"):
+    for variant in ("unsharded", "dp", "fsdp", "dp_arg_shardings"):
         t = r[variant]
         assert 0 < t["min_ms"] <= t["median_ms"] <= t["max_ms"] and t["compile_s"] >= 0
         d = diagnosis[variant]
@@ -30,7 +32,9 @@ def test_sharding_benchmark_smoke(tmp_path):
         assert text.startswith("HloModule")
     # on the CPU the mesh compiles to the same instructions as no mesh
     assert diagnosis["dp"]["hlo_diff_vs_unsharded"] == {}
-    assert math.isfinite(diagnosis["dp_in_shardings_overhead_pct"])
+    assert math.isfinite(diagnosis["dp_arg_shardings_overhead_pct"])
     assert set(r["overhead_pct"]) == {"dp", "fsdp"}
+    assert set(r["stream_overhead_pct"]) == {"dp", "fsdp", "dp_arg_shardings"}
+    assert all(r[v]["stream_ms"] > 0 for v in ("unsharded", "dp", "fsdp", "dp_arg_shardings"))
     assert all(math.isfinite(v) for v in r["overhead_pct"].values())
     assert isinstance(report["within_5pct"], bool)

@@ -49,6 +49,7 @@ from wmplan.train.checkpoint import CheckpointManager, _atomic_write_text, norma
 from wmplan.train.logging import MetricsLog, tensorboard_writer
 from wmplan.train.optim import OptimConfig, make_optimizer, make_schedule
 from wmplan.train.sharding import (
+    batch_shardings,
     is_primary,
     jit_sharded_step,
     shard_batch,
@@ -370,19 +371,23 @@ def _compile_step(step_fn, abstract, state_shardings, first_batch, mesh):
     AOT-compiled for `abstract` and `batch = put(first_batch)`, the state donated.
     `benchmarks/sharding.py` times exactly this program with and without a mesh.
 
-    With a mesh, `put` is `shard_batch` (one batched `device_put` on one process; global
-    arrays assembled from the processes' slices on several) and the jit has no
-    `in_shardings`: it takes the shardings of the placed batch and of `abstract`. Explicit
-    `in_shardings` with the host batch going into the call compile the same program but cost
-    a `small` nav world-model update on an H100 ~25 % (9.3 -> 11.6 ms), against ~2 % for
-    this form (benchmarks/RESULTS.md, issue 8).
+    On one process `put` is the identity with a mesh too: the compiled call places the host
+    batch by its input shardings. A `device_put` of each leaf first (`shard_batch`) cost
+    ~1.3 ms of host time a step on a CPU (3 leaves, the previous update still running), and
+    on an H100 the form without `in_shardings` and with `shard_batch` (benchmark variant
+    `dp_arg_shardings`) was +9 / +10 % where this one was -1 / -0.5 % (one machine, two
+    runs; another machine measured this form at +25 %: benchmarks/RESULTS.md, issue 8).
+    Several processes must assemble global arrays from their slices, so there `put` is
+    `shard_batch`.
     """
+    identity = lambda b: b  # noqa: E731
     if mesh is None:
-        put = lambda b: b  # noqa: E731  the compiled call transfers the host batch
+        put = identity
         jitted = jax.jit(step_fn, donate_argnums=0, out_shardings=(state_shardings, None))
     else:
-        put = functools.partial(shard_batch, mesh=mesh)
-        jitted = jit_sharded_step(step_fn, mesh, state_shardings)
+        in_batch = batch_shardings(first_batch, mesh)  # also checks divisibility
+        put = identity if jax.process_count() == 1 else functools.partial(shard_batch, mesh=mesh)
+        jitted = jit_sharded_step(step_fn, mesh, state_shardings, in_batch)
     batch = put(first_batch)
     # AOT: compiled once for these shapes; a batch of other shapes raises instead of
     # recompiling silently.

@@ -279,12 +279,11 @@ def jit_sharded_step(
             the previous step's output).
         batch_shardings: `None` (default): no `in_shardings` at all; the call takes the
             shardings of its arguments (a batch from `shard_batch`, a state already placed).
-            This is what `fit` uses. A sharding (or tree of them, e.g.
-            `batch_shardings(batch, mesh)`): explicit `in_shardings` for state and batch,
-            and the call also takes a host (numpy) batch as it is. Both compile the same
-            program, but on an H100 the explicit form made a `small` nav world-model update
-            ~25 % slower than without a mesh (9.3 -> 11.6 ms, `benchmarks/sharding.py`,
-            variant `dp_in_shardings`), the argument form ~2 %.
+            A sharding (or tree of them, e.g. `batch_shardings(batch, mesh)`): explicit
+            `in_shardings` for state and batch, and the call also takes a host (numpy)
+            batch as it is; this is what `fit` uses on one process. Both compile the same
+            program; which one costs less host time differed between two H100 machines
+            (`benchmarks/sharding.py`, variant `dp_arg_shardings`; benchmarks/RESULTS.md).
 
     Returns:
         The jitted function (lower/compile it with the abstract state and the batch).
