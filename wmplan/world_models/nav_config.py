@@ -41,6 +41,7 @@ class NavConfig:
       dtype: compute dtype "float32" | "bfloat16" (parameters and logits stay float32).
       attention: "xla" (every backend) or "cudnn" (cuDNN fused attention on NVIDIA GPUs, for
         the self- and cross-attention; needs dtype "bfloat16"). Same parameters either way.
+        On an H100 "cudnn" made plans 12-25 % slower (docs/world_models.md).
     """
 
     num_tokens: int = 16
