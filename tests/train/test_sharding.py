@@ -117,11 +117,11 @@ def test_batch_shardings_and_a_host_batch_into_the_sharded_step():
     assert shardings == {"x": sh.batch_sharding(mesh), "t": sh.replicated(mesh)}
     fn = lambda s, b: (s + 1, {"m": jnp.sum(b["x"]) * b["t"]})  # noqa: E731
     state0 = jax.device_put(jnp.zeros(()), sh.replicated(mesh))
-    # explicit in_shardings: the numpy batch goes into the call as it is
+    # explicit in_shardings (what fit does on one process): the numpy batch goes in as it is
     step = sh.jit_sharded_step(fn, mesh, sh.replicated(mesh), shardings)
     state, metrics = step(state0, batch)
     assert float(state) == 1.0 and float(metrics["m"]) == 30.0
-    # what fit does: no in_shardings, the batch placed by shard_batch
+    # no in_shardings: the shardings of the placed state and of a shard_batch batch
     step = sh.jit_sharded_step(fn, mesh, sh.replicated(mesh))
     state, metrics = step(state, sh.shard_batch(batch, mesh))
     assert float(state) == 2.0 and float(metrics["m"]) == 30.0
