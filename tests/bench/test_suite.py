@@ -6,6 +6,7 @@ import math
 import subprocess
 import sys
 
+import jax
 import pytest
 
 from wmplan import cli
@@ -175,6 +176,20 @@ def test_train(tmp_path):
         _timing_ok(r["step"])
         assert _positive(r["examples_per_s"]) and _positive(r["flops_per_step"])
     assert rows[1]["tokens_per_s"] == pytest.approx(8 * rows[1]["examples_per_s"])
+    assert rows[0]["attention"] is None and rows[1]["attention"] == "xla"
+
+
+def test_train_attention_reaches_the_compact_tokenizer(tmp_path):
+    """--attention cudnn builds the compact tokenizer with cuDNN attention: on a CPU its
+    tracing fails in JAX's cuDNN attention and the row records that error."""
+    argv = ["bench", "train", "--what", "compact", "--preset", "tiny", "--tokens", "8"]
+    argv += ["--dtype", "bfloat16", "--attention", "cudnn", "--batch-size", "2", *_FAST]
+    assert cli.main([*argv, "--out", str(tmp_path)]) == 0
+    (row,) = json.loads((tmp_path / "train.json").read_text())["results"]
+    if jax.default_backend() == "cpu":
+        assert "cuDNN" in row["error"], row["error"]
+    else:
+        assert row["error"] is None and row["attention"] == "cudnn"
 
 
 def test_ceiling_and_floor(tmp_path):

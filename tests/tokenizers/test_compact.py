@@ -293,3 +293,25 @@ def test_registry_overrides_and_paper_size():
     count = sum(int(np.prod(x.shape)) for x in jax.tree.leaves(shapes))
     assert 740e6 < count < 810e6, count
     assert dataclasses.asdict(paper.config)["decoder_dim"] == 1024
+
+
+def test_attention_implementation_reaches_resampler_and_decoder():
+    """`attention` picks the kernels of the resampler's and D_compact's attention, not the
+    parameters; it needs bf16, and tracing the cuDNN model on a CPU fails in JAX's cuDNN
+    attention (so the choice reaches the kernels)."""
+    assert registry.make_config("compact", "tiny").attention == "xla"
+    with pytest.raises(ValueError, match="CompactConfig.attention must be one of"):
+        registry.make_config("compact", "tiny", attention="flash")
+    with pytest.raises(ValueError, match='attention="cudnn" needs dtype="bfloat16"'):
+        registry.make_config("compact", "tiny", attention="cudnn")
+    xla = registry.make_tokenizer("compact", "tiny", dtype="bfloat16", **_OVERRIDES)
+    cudnn = registry.make_tokenizer(
+        "compact", "tiny", dtype="bfloat16", attention="cudnn", **_OVERRIDES
+    )
+    assert (xla.decoder.attention, xla.encoder.resampler.attention) == ("xla", "xla")
+    assert (cudnn.decoder.attention, cudnn.encoder.resampler.attention) == ("cudnn", "cudnn")
+    images = jax.ShapeDtypeStruct((1, _SIZE, _SIZE, 3), jnp.uint8)
+    jax.eval_shape(xla.init, jax.random.key(0), images)  # XLA: traces on a CPU
+    if jax.default_backend() == "cpu":
+        with pytest.raises(RuntimeError, match="cuDNN"):
+            jax.eval_shape(cudnn.init, jax.random.key(0), images)

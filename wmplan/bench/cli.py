@@ -177,6 +177,13 @@ def add_train(p: argparse.ArgumentParser) -> None:
     p.add_argument("--tokens", nargs="+", type=int, default=[16])
     p.add_argument("--heads", nargs="+", choices=["full", "factorized"], default=["full"])
     p.add_argument("--dtype", choices=["float32", "bfloat16"], default="float32")
+    p.add_argument(
+        "--attention",
+        choices=["xla", "cudnn"],
+        default="xla",
+        help="attention kernels of the compact tokenizer and the world model (cudnn: NVIDIA "
+        "GPUs, needs --dtype bfloat16)",
+    )
     p.add_argument("--batch-size", type=int, default=64)
 
 

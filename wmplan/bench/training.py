@@ -35,9 +35,9 @@ from wmplan.bench.ceiling import against_floor, ceiling_tflops
 from wmplan.bench.models import (
     WM_SIZES,
     ModelSpec,
-    build_tokenizer,
     build_world_model,
     random_params,
+    tokenizer_spec,
 )
 from wmplan.tokenizers import registry as tok_registry
 from wmplan.train.loop import train_step
@@ -94,20 +94,26 @@ def bench_train(
     dtype: str,
     batch: int,
     *,
+    attention: str = "xla",
     repeats: int,
     budget_s: float,
     options,
     ceiling,
     seed: int = 0,
 ) -> dict:
-    """One row: the compiled step's time, throughput, FLOPs, floor and memory."""
-    spec = ModelSpec(size=size, tokens=tokens, head=head, dtype=dtype)
+    """One row: the compiled step's time, throughput, FLOPs, floor and memory. `attention`
+    ("xla" | "cudnn") is the compact tokenizer's or the world model's (the conv target
+    tokenizer has none)."""
+    spec = ModelSpec(size=size, tokens=tokens, head=head, dtype=dtype, attention=attention)
     if what == "target":  # the preset's own target tokenizer (its grid, its token count)
         kind, tok = "target", tok_registry.make_tokenizer("target", spec.tok_preset, dtype=dtype)
     else:
-        kind, tok = build_tokenizer(spec)
-        if what == "compact" and kind != "compact":
-            raise ValueError(f"tokens {tokens}: CompACT tokenizers have at most 16 tokens")
+        kind, overrides = tokenizer_spec(spec.tok_preset, tokens, dtype)
+        if what == "compact":
+            if kind != "compact":
+                raise ValueError(f"tokens {tokens}: CompACT tokenizers have at most 16 tokens")
+            overrides["attention"] = attention
+        tok = tok_registry.make_tokenizer(kind, spec.tok_preset, **overrides)
     wm = build_world_model(spec, tok) if what == "world-model" else None
     rng = np.random.default_rng(seed)
     init, loss, trainable, data, step_flops = _loss_and_batch(what, tok, wm, batch, rng)
@@ -143,6 +149,7 @@ def bench_train(
         "tokens": tokens if what != "target" else int(tok.num_tokens),
         "head": head if what == "world-model" else None,
         "dtype": dtype,
+        "attention": attention if what != "target" else None,
         "batch": batch,
         "params": n_params,
         "step": t,
@@ -184,6 +191,7 @@ def run(args) -> dict:
                             head,
                             args.dtype,
                             args.batch_size,
+                            attention=args.attention,
                             repeats=args.repeats,
                             budget_s=args.budget_s,
                             options=options,
@@ -193,8 +201,9 @@ def run(args) -> dict:
                         s, fl = r["step"], r["floor"]
                         pct = f"{fl['fraction'] * 100:6.1f}" if fl["fraction"] else f"{'-':>6s}"
                         tps = f"{r['tokens_per_s']:10.0f}" if r["tokens_per_s"] else f"{'-':>10s}"
+                        label = what + ("+cudnn" if r["attention"] == "cudnn" else "")
                         print(
-                            f"{what:12s} {size:6s} {r['tokens']:4d} {str(r['head']):10s} "
+                            f"{label:12s} {size:6s} {r['tokens']:4d} {str(r['head']):10s} "
                             f"{r['batch']:5d} {s['median_ms']:9.2f} "
                             f"{s['p10_ms']:7.2f}-{s['p90_ms']:<7.2f} "
                             f"{r['examples_per_s']:9.1f} {tps} "

@@ -89,6 +89,7 @@ class CompactTokenizer:
                 mlp_dim=config.resampler_mlp_dim,
                 num_channels=self.fsq.num_channels,
                 dtype=dtype,
+                attention=config.attention,
             ),
         )
         self.decoder = CompactDecoder(
@@ -102,6 +103,7 @@ class CompactTokenizer:
             mask_ratio_cond=config.mask_ratio_cond,
             qk_norm=config.qk_norm,
             dtype=dtype,
+            attention=config.attention,
         )
 
     # -- static facts --------------------------------------------------------------------

@@ -17,6 +17,7 @@ from wmplan.world_models import maskgit
 
 PRESETS = ("tiny", "small", "paper")
 _DTYPES = ("float32", "bfloat16")
+_ATTENTION = ("xla", "cudnn")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,6 +45,10 @@ class CompactConfig:
       decode_steps, temperature, choice_temperature, guidance: inference defaults (paper: 16
         steps; guidance None = conditional pass only, equivalent to scale 1).
       dtype: compute dtype of resampler and D_compact ("float32" | "bfloat16"); FSQ is f32.
+      attention: "xla" (every backend) or "cudnn" (cuDNN fused attention on NVIDIA GPUs, for
+        the resampler's and D_compact's attention; needs dtype "bfloat16"). Same parameters
+        either way. D_compact attends over N + M tokens (272 at `small`), where a fused
+        kernel avoids writing the [B, heads, N + M, N + M] scores (benchmarks/RESULTS.md).
     """
 
     target: TargetConfig = dataclasses.field(default_factory=TargetConfig)
@@ -69,6 +74,7 @@ class CompactConfig:
     choice_temperature: float = 4.5
     guidance: float | None = None
     dtype: str = "float32"
+    attention: str = "xla"
 
     def __post_init__(self):
         ints = (
@@ -103,6 +109,15 @@ class CompactConfig:
         maskgit.mask_schedule(0.0, self.mask_method)  # validates the name
         if self.dtype not in _DTYPES:
             raise ValueError(f"CompactConfig.dtype must be one of {_DTYPES}; got {self.dtype!r}")
+        if self.attention not in _ATTENTION:
+            raise ValueError(
+                f"CompactConfig.attention must be one of {_ATTENTION}; got {self.attention!r}"
+            )
+        if self.attention == "cudnn" and self.dtype != "bfloat16":
+            raise ValueError(
+                'CompactConfig.attention="cudnn" needs dtype="bfloat16" (cuDNN fused attention '
+                f"takes half-precision inputs); got dtype={self.dtype!r}"
+            )
         FSQ(self.levels)
 
     @property

@@ -34,6 +34,7 @@ class LatentResampler(nn.Module):
     mlp_dim: int
     num_channels: int
     dtype: Any = jnp.float32
+    attention: str = "xla"  # `dot_product_attention`'s implementation: "xla" | "cudnn"
 
     @nn.compact
     def __call__(self, features: jax.Array) -> jax.Array:
@@ -42,7 +43,11 @@ class LatentResampler(nn.Module):
         x = jnp.broadcast_to(queries.astype(self.dtype), (features.shape[0], *queries.shape))
         for i in range(self.depth):
             x = CrossAttentionBlock(
-                self.num_heads, self.mlp_dim, dtype=self.dtype, name=f"block_{i}"
+                self.num_heads,
+                self.mlp_dim,
+                dtype=self.dtype,
+                implementation=self.attention,
+                name=f"block_{i}",
             )(x, memory)
         x = nn.LayerNorm(dtype=self.dtype, name="norm_out")(x)
         return nn.Dense(self.num_channels, dtype=jnp.float32, name="to_codes")(
@@ -77,6 +82,7 @@ class CompactDecoder(nn.Module):
     mask_ratio_cond: bool = True
     qk_norm: bool = True
     dtype: Any = jnp.float32
+    attention: str = "xla"  # `dot_product_attention`'s implementation: "xla" | "cudnn"
 
     @nn.compact
     def __call__(self, codes: jax.Array, target_inputs: jax.Array, drop: jax.Array) -> jax.Array:
@@ -103,6 +109,7 @@ class CompactDecoder(nn.Module):
                 a_pre_only=i == self.depth - 1,
                 qk_norm=self.qk_norm,
                 dtype=self.dtype,
+                implementation=self.attention,
                 name=f"block_{i}",
             )(z, x, cond)
 
