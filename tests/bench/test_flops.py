@@ -111,6 +111,33 @@ def test_taps_and_hlo_dots():
     assert xla.hlo_dot_flops(by_name) == xla.hlo_dot_flops(inline) == 2 * 2 * 3 * 5
 
 
+def test_hlo_written_bytes():
+    """What the top-level kernels write: outputs of fusions and loops, not the fused insides,
+    the reducers' scalars or the parameters; a tuple result counts each of its arrays."""
+    x, w = jnp.ones((64, 32)), jnp.ones((32, 128))
+    c = jax.jit(lambda a, b: jnp.tanh(a @ b).sum(0)).lower(x, w).compile()
+    got = xla.hlo_written_bytes(c.as_text())
+    assert got["total"] == 128 * 4 and got["by_shape"] == [["f32[128]", 512, 1]]
+    assert xla.bytes_accessed(c) >= (64 * 32 + 32 * 128 + 128) * 4  # reads both inputs once
+    text = "\n".join(
+        [
+            "%fused_computation (p: f32[4]) -> f32[4] {",
+            "  %p = f32[4]{0} parameter(0)",
+            "  ROOT %e = f32[4]{0} exponential(%p)",
+            "}",
+            "ENTRY %main (a: f32[4]) -> (f32[4], s8[16]) {",
+            "  %a = f32[4]{0} parameter(0)",
+            "  %f = f32[4]{0} fusion(%a), kind=kLoop, calls=%fused_computation",
+            '  %cc = (bf16[2,8]{1,0}, s8[16]{0}) custom-call(%f), custom_call_target="x"',
+            "  ROOT %t = (f32[4]{0}, s8[16]{0}) tuple(%f, %cc)",
+            "}",
+        ]
+    )
+    got = xla.hlo_written_bytes(text, top=2)
+    assert got["total"] == 16 + 32 + 16 and got["instructions"] == 3
+    assert got["by_shape"] == [["bf16[2,8]", 32, 1], ["f32[4]", 16, 1]]
+
+
 def test_plan_sums_its_parts():
     tok = tok_registry.make_tokenizer("compact", "tiny")
     wm = wm_registry.for_tokenizer("nav", "tiny", tok, 3)

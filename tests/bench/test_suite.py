@@ -175,6 +175,10 @@ def test_train(tmp_path):
         assert r["error"] is None, r["error"]
         _timing_ok(r["step"])
         assert _positive(r["examples_per_s"]) and _positive(r["flops_per_step"])
+        assert _positive(r["bytes_per_step"]) and _positive(r["memory_floor"]["fraction"])
+        w = r["written"]
+        sizes = [b for _, b, _ in w["by_shape"]]
+        assert 0 < sum(sizes) <= w["total"] and sizes == sorted(sizes, reverse=True)
     assert rows[1]["tokens_per_s"] == pytest.approx(8 * rows[1]["examples_per_s"])
     assert rows[0]["attention"] is None and rows[1]["attention"] == "xla"
 
@@ -204,6 +208,14 @@ def test_ceiling_and_floor(tmp_path):
     assert f["floor_ms"] == pytest.approx(2000.0) and f["achieved_tflops"] == pytest.approx(500)
     assert f["over_floor"] == pytest.approx(0.002) and f["fraction"] == pytest.approx(500)
     assert ceiling.against_floor(0.0, 1.0, 1.0)["over_floor"] is None
+    mem = report["ceiling"]["memory"]
+    assert mem["bytes_per_call"] == 2 * mem["array_bytes"] and _positive(mem["gbps"])
+    b = ceiling.against_bandwidth(4e9, measured_ms=4.0, gbps=2000.0)  # floor 2 ms
+    assert b["floor_ms"] == pytest.approx(2.0) and b["achieved_gbps"] == pytest.approx(1000)
+    assert b["over_floor"] == pytest.approx(2.0) and b["fraction"] == pytest.approx(0.5)
+    assert ceiling.against_bandwidth(None, 1.0, 1.0)["floor_ms"] is None
+    with pytest.raises(ValueError, match="array_bytes"):
+        ceiling.bandwidth_ceiling(2)
     assert timing.output_paths(tmp_path / "x.json", "planning")[1].endswith("x_")
     assert timing.output_paths(tmp_path, "planning")[0] == tmp_path / "planning.json"
     s = timing.summarize_ms([0.001, 0.003, 0.002])

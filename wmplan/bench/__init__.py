@@ -4,7 +4,8 @@
   token count, random weights;
 * `flops`: FLOPs from the shapes (nav CDiT iteration, history, rollout; tokenizers; a plan);
 * `xla`: XLA's FLOP count of the loop-free pieces (lowered, its dots, compiled) as a check;
-* `ceiling`: the measured bf16 / f32 matmul ceiling, the floor and the fraction reached;
+* `ceiling`: the measured bf16 / f32 matmul ceiling and memory bandwidth, the floors and the
+  fractions reached;
 * `timing`: AOT compile with memory analysis, timed calls (median, spread), JSON, header;
 * `planning`: one plan (`Agent.act`) timed and broken down (CompACT Fig. 1);
 * `sweeps`: population, rollouts, horizon, unmasking steps, size, agents, precision;

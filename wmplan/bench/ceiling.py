@@ -9,8 +9,14 @@ precision, jitted, timed like every other program of the suite (compile excluded
   Ampere / Hopper GPUs XLA uses TF32 tensor cores for it);
 * "float32_highest": f32 at `Precision.HIGHEST` (full FP32 arithmetic), for reference.
 
-`floor(flops, ceiling, dtype)` is the time a program of that many matmul FLOPs would take at
-the ceiling of its compute dtype, and `against_floor` sets a measured time against it.
+`against_floor(flops, ms, tflops)` sets a measured time against the time a program of that
+many matmul FLOPs would take at the ceiling of its compute dtype.
+
+The memory ceiling (`bandwidth_ceiling`, in `ceilings(...)["memory"]`): one elementwise
+`x * a + b` over an f32 array of `bandwidth_bytes` (default 1 GiB on an accelerator, 64 MiB on
+CPU), which reads the array once and writes one as large: 2 x the array's bytes a call.
+`against_bandwidth(bytes, ms, gbps)` is the memory counterpart of `against_floor`, for
+programs whose bytes moved (XLA's "bytes accessed") rather than their FLOPs bound them.
 """
 
 from __future__ import annotations
@@ -27,6 +33,10 @@ PRECISIONS = ("bfloat16", "float32", "float32_highest")
 
 def default_size() -> int:
     return 1024 if jax.default_backend() == "cpu" else 8192
+
+
+def default_bandwidth_bytes() -> int:
+    return (64 if jax.default_backend() == "cpu" else 1024) * 2**20
 
 
 def matmul_ceiling(
@@ -47,6 +57,62 @@ def matmul_ceiling(
         t.pop("memory")
         out[name] = {**t, "tflops": out["flops_per_call"] / (t["median_ms"] * 1e-3) / 1e12}
         del a, b
+    return out
+
+
+def bandwidth_ceiling(array_bytes: int | None = None, *, repeats: int = 20) -> dict[str, Any]:
+    """{"array_bytes", "bytes_per_call", "median_ms", ..., "gbps"}: the device's measured
+    memory bandwidth, from an elementwise pass that reads and writes `array_bytes` each."""
+    array_bytes = default_bandwidth_bytes() if array_bytes is None else array_bytes
+    if array_bytes < 4:
+        raise ValueError(f"array_bytes must be >= 4 (one f32), got {array_bytes}")
+    x = jnp.ones((array_bytes // 4,), jnp.float32)  # f32 [n]
+    t = timing.timed_program(lambda v: v * 1.5 + 0.25, x, repeats=repeats)
+    t.pop("memory")
+    moved = 2 * x.size * 4  # one read, one write
+    del x
+    return {
+        "array_bytes": array_bytes,
+        "bytes_per_call": moved,
+        **t,
+        "gbps": moved / (t["median_ms"] * 1e-3) / 1e9,
+    }
+
+
+def ceilings(
+    size: int | None = None, *, repeats: int = 20, bandwidth_bytes: int | None = None
+) -> dict[str, Any]:
+    """The matmul ceilings (`matmul_ceiling`) with the memory bandwidth under "memory"."""
+    out = matmul_ceiling(size, repeats=repeats)
+    out["memory"] = bandwidth_ceiling(bandwidth_bytes, repeats=repeats)
+    return out
+
+
+def ceiling_gbps(ceiling: dict[str, Any] | None) -> float | None:
+    """The measured memory bandwidth in GB/s, or None (no ceiling, or one without it)."""
+    if not ceiling or "memory" not in ceiling:
+        return None
+    return ceiling["memory"]["gbps"]
+
+
+def against_bandwidth(num_bytes: float | None, measured_ms: float | None, gbps: float | None):
+    """{"floor_ms", "over_floor", "achieved_gbps", "fraction"} of a program that moves
+    `num_bytes` measured at `measured_ms`, against a `gbps` bandwidth (None where unknown)."""
+    out: dict[str, float | None] = {
+        "floor_ms": None,
+        "over_floor": None,
+        "achieved_gbps": None,
+        "fraction": None,
+    }
+    if not num_bytes:
+        return out
+    if measured_ms:
+        out["achieved_gbps"] = num_bytes / (measured_ms * 1e-3) / 1e9
+    if gbps:
+        out["floor_ms"] = num_bytes / (gbps * 1e9) * 1e3
+        if measured_ms:
+            out["over_floor"] = measured_ms / out["floor_ms"]
+            out["fraction"] = out["achieved_gbps"] / gbps
     return out
 
 
@@ -77,10 +143,11 @@ def against_floor(flops: float, measured_ms: float | None, tflops: float | None)
 
 
 def run(args) -> dict:
-    """`wmplan bench ceiling`: the three ceilings, printed and written to `ceiling.json`."""
+    """`wmplan bench ceiling`: the three matmul ceilings and the memory bandwidth, printed and
+    written to `ceiling.json`."""
     json_path, _ = timing.output_paths(args.out, "ceiling")
     report = {**timing.report_header(), "args": timing.arguments(args)}
-    report["ceiling"] = c = matmul_ceiling(args.ceiling_size or None, repeats=args.repeats)
+    report["ceiling"] = c = ceilings(args.ceiling_size or None, repeats=args.repeats)
     print(f"device: {report['device']} ({report['platform']}), jax {report['jax']}")
     for name in PRECISIONS:
         t = c[name]
@@ -88,6 +155,11 @@ def run(args) -> dict:
             f"{name:16s} {c['size']}^3: {t['median_ms']:9.3f} ms (p10 {t['p10_ms']:.3f}, "
             f"p90 {t['p90_ms']:.3f}) = {t['tflops']:8.2f} TFLOP/s"
         )
+    m = c["memory"]
+    print(
+        f"{'memory':16s} {m['array_bytes'] / 2**20:.0f} MiB in+out: {m['median_ms']:9.3f} ms "
+        f"= {m['gbps']:8.1f} GB/s"
+    )
     timing.write_json(report, json_path)
     if json_path:
         print("wrote", json_path)

@@ -209,7 +209,7 @@ def add_parsers(bench: argparse.ArgumentParser) -> None:
             "latency vs population, rollouts, horizon, steps, size, agents, dtype",
         ),
         ("train", add_train, "training throughput of the tokenizers and world models"),
-        ("ceiling", add_ceiling, "the device's measured bf16 / f32 matmul ceiling"),
+        ("ceiling", add_ceiling, "the measured bf16 / f32 matmul ceiling, memory bandwidth"),
         ("report", add_report, "merge planning JSONs of several runs: one table, JSON, plots"),
     ):
         add(sub.add_parser(name, help=text, description=text))

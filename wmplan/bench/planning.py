@@ -305,10 +305,11 @@ def model_spec(args, size: str, tokens: int, head: str, **changes) -> ModelSpec:
 def measure_ceiling(args) -> dict | None:
     if args.ceiling_size == 0:
         return None
-    c = ceiling_lib.matmul_ceiling(args.ceiling_size, repeats=args.repeats)
+    c = ceiling_lib.ceilings(args.ceiling_size, repeats=args.repeats)
     print(
         f"matmul ceiling ({c['size']}^3): "
-        + ", ".join(f"{k} {c[k]['tflops']:.1f} TFLOP/s" for k in ceiling_lib.PRECISIONS),
+        + ", ".join(f"{k} {c[k]['tflops']:.1f} TFLOP/s" for k in ceiling_lib.PRECISIONS)
+        + f"; memory {c['memory']['gbps']:.0f} GB/s",
         flush=True,
     )
     return c

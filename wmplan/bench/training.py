@@ -16,6 +16,10 @@ batch of random data at `--batch-size` and timed after compile (median and sprea
 FLOPs per step are 3x the forward pass counted from the shapes (`wmplan.bench.flops`; the
 backward pass costs about twice the forward), except that a frozen ViT backbone is counted
 once (no backward through it); the achieved TFLOP/s is set against the measured ceiling.
+Bytes per step are XLA's "bytes accessed" of the compiled step (no loops in it, so the count
+is the whole step's), set against the measured memory bandwidth (`memory_floor`), with the
+largest tensors the step's kernels write (`written`, `wmplan.bench.xla.hlo_written_bytes`):
+a step far from its FLOP floor but near its memory floor is bound by traffic, not matmuls.
 
     wmplan bench train --what target compact world-model --preset small --batch-size 64
 """
@@ -30,8 +34,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from wmplan.bench import flops as flops_lib
-from wmplan.bench import timing
-from wmplan.bench.ceiling import against_floor, ceiling_tflops
+from wmplan.bench import timing, xla
+from wmplan.bench.ceiling import against_bandwidth, against_floor, ceiling_gbps, ceiling_tflops
 from wmplan.bench.models import (
     WM_SIZES,
     ModelSpec,
@@ -133,6 +137,8 @@ def bench_train(
         ema_decay=optim.ema_decay if optim.ema_decay is not None else 0.0,
     )
     compiled, info = timing.compile_program(step, state, data, options=options, donate_argnums=0)
+    step_bytes = xla.bytes_accessed(compiled)
+    written = xla.hlo_written_bytes(compiled.as_text())
     holder = [state]
 
     def call():
@@ -157,6 +163,9 @@ def bench_train(
         "tokens_per_s": batch * wm.num_tokens * per_s if wm is not None else None,
         "flops_per_step": step_flops,
         "floor": against_floor(step_flops, t["median_ms"], ceiling_tflops(ceiling, dtype)),
+        "bytes_per_step": step_bytes,
+        "memory_floor": against_bandwidth(step_bytes, t["median_ms"], ceiling_gbps(ceiling)),
+        "written": written,
         "device_peak_after": timing.device_peak_bytes(),
         "error": None,
     }
@@ -175,7 +184,7 @@ def run(args) -> dict:
     print(
         f"{'what':12s} {'size':6s} {'tok':>4s} {'head':10s} {'batch':>5s} {'step ms':>9s} "
         f"{'p10-p90':>15s} {'ex/s':>9s} {'tokens/s':>10s} {'TFLOP/s':>8s} {'% ceil':>6s} "
-        f"{'compile s':>9s}"
+        f"{'GB/step':>8s} {'% bw':>5s} {'compile s':>9s}"
     )
     for what in args.what:
         for size in args.presets:
@@ -200,6 +209,9 @@ def run(args) -> dict:
                         )
                         s, fl = r["step"], r["floor"]
                         pct = f"{fl['fraction'] * 100:6.1f}" if fl["fraction"] else f"{'-':>6s}"
+                        mf, gb = r["memory_floor"], r["bytes_per_step"]
+                        bw = f"{mf['fraction'] * 100:5.1f}" if mf["fraction"] else f"{'-':>5s}"
+                        gbs = f"{gb / 1e9:8.2f}" if gb else f"{'-':>8s}"
                         tps = f"{r['tokens_per_s']:10.0f}" if r["tokens_per_s"] else f"{'-':>10s}"
                         label = what + ("+cudnn" if r["attention"] == "cudnn" else "")
                         print(
@@ -207,7 +219,8 @@ def run(args) -> dict:
                             f"{r['batch']:5d} {s['median_ms']:9.2f} "
                             f"{s['p10_ms']:7.2f}-{s['p90_ms']:<7.2f} "
                             f"{r['examples_per_s']:9.1f} {tps} "
-                            f"{fl['achieved_tflops']:8.2f} {pct} {s['compile_s']:9.1f}",
+                            f"{fl['achieved_tflops']:8.2f} {pct} {gbs} {bw} "
+                            f"{s['compile_s']:9.1f}",
                             flush=True,
                         )
                     except Exception as e:  # e.g. out of memory

@@ -9,6 +9,12 @@ K/V (`check_nav`), a tokenizer's encoder and one decoding pass (`check_tokenizer
 the compiled count undercounts large batches (the matrix products that became cuBLAS custom
 calls are not counted; benchmarks/RESULTS.md), so the suite records every count and trusts
 the analytic one.
+
+Bytes, for programs that memory rather than matmuls bound: `bytes_accessed(compiled)` is
+XLA's "bytes accessed" (every top-level instruction's operands and output, after fusion), and
+`hlo_written_bytes(text)` sums the outputs of the compiled HLO's top-level instructions (what
+each kernel writes to memory; fusion internals stay in registers), largest shapes first, to
+say which tensors the traffic is. Both count a `while` body once, like the FLOPs.
 """
 
 from __future__ import annotations
@@ -72,6 +78,71 @@ def hlo_dot_flops(hlo_text: str) -> float:
         k = math.prod(lhs[int(i)] for i in contract.group(1).split(",") if i)
         total += 2.0 * math.prod(shapes[name]) * k
     return total
+
+
+_DTYPE_BYTES = {"pred": 1, "s8": 1, "u8": 1, "bf16": 2, "f16": 2, "s16": 2, "u16": 2}
+_DTYPE_BYTES |= {"f32": 4, "s32": 4, "u32": 4, "f64": 8, "s64": 8, "u64": 8, "c64": 8}
+_COMPUTATION = re.compile(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$")
+_ASSIGN = re.compile(r"^\s*(?:ROOT\s+)?%?[\w.\-]+\s*=\s*(.*)$")
+_ARRAY = re.compile(r"(\w+)\[([\d,]*)\]")
+_NOT_WRITTEN = ("parameter", "constant", "get-tuple-element", "bitcast", "tuple")
+
+
+def _result_shapes(rhs: str) -> tuple[list[tuple[str, str]], str]:
+    """([(dtype, dims), ...], op) of an instruction's right-hand side: one array shape, or a
+    tuple of them `(f32[2]{0}, s8[4]{0}) custom-call(...)`."""
+    if rhs.startswith("("):
+        depth, end = 0, len(rhs)
+        for pos, ch in enumerate(rhs):
+            depth += {"(": 1, ")": -1}.get(ch, 0)
+            if depth == 0:
+                end = pos + 1
+                break
+        shapes, rest = rhs[:end], rhs[end:]
+    else:
+        head, _, rest = rhs.partition(" ")
+        shapes = head
+    op = re.match(r"\s*([\w-]+)", rest)
+    return _ARRAY.findall(shapes), op.group(1) if op else ""
+
+
+def hlo_written_bytes(hlo_text: str, *, top: int = 8) -> dict[str, Any]:
+    """{"total", "instructions", "by_shape": [[shape, bytes, count], ...]} of the outputs of
+    the top-level instructions of compiled HLO text (not inside fused computations;
+    nor in the scalar computations of reductions, `to_apply=`; parameters, constants, tuples
+    and bitcasts write nothing), the `top` largest shapes."""
+    appliers = set(re.findall(r"to_apply=%?([\w.\-]+)", hlo_text))
+    by_shape: dict[str, list[int]] = {}
+    computation = ""
+    for line in hlo_text.splitlines():
+        header = _COMPUTATION.match(line)
+        if header and not line[:1].isspace():
+            computation = header.group(1)
+            continue
+        if "fused" in computation or "wrapped" in computation or computation in appliers:
+            continue
+        m = _ASSIGN.match(line)
+        if not m:
+            continue
+        shapes, op = _result_shapes(m.group(1))
+        if op in _NOT_WRITTEN:
+            continue
+        for dtype, dims in shapes:
+            key = f"{dtype}[{dims}]"
+            entry = by_shape.setdefault(key, [0, 0])
+            entry[0] += math.prod(_dims(dims)) * _DTYPE_BYTES.get(dtype, 4)
+            entry[1] += 1
+    ranked = sorted(by_shape.items(), key=lambda kv: -kv[1][0])
+    return {
+        "total": sum(b for b, _ in by_shape.values()),
+        "instructions": sum(n for _, n in by_shape.values()),
+        "by_shape": [[k, b, n] for k, (b, n) in ranked[:top]],
+    }
+
+
+def bytes_accessed(compiled: Any) -> float | None:
+    """XLA's "bytes accessed" of a compiled program, or None where the backend has none."""
+    return _or_none(lambda: float(_first(compiled.cost_analysis())["bytes accessed"]))
 
 
 def xla_flops(fn, *args, compiled: bool = False) -> dict[str, float | None]:
