@@ -138,6 +138,26 @@ def test_hlo_written_bytes():
     assert got["by_shape"] == [["bf16[2,8]", 32, 1], ["f32[4]", 16, 1]]
 
 
+def test_rollout_bytes():
+    """XLA's bytes of the rollout's two pieces grow with the batch, and a plan's total is
+    I x H x (S x iteration + history)."""
+    from wmplan.bench.models import ModelSpec, build
+    from wmplan.bench.planning import PlanSpec, rollout_bytes
+
+    m = build(ModelSpec(size="tiny", tokens=8, head="factorized"))
+    params = _abstract(lambda: m.wm_params)
+    one, many = xla.nav_bytes(m.wm, params, 1), xla.nav_bytes(m.wm, params, 16)
+    weights = sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(params))
+    for name in ("iteration", "history"):
+        assert 0 < one[name] < many[name], name
+    assert one["iteration"] > weights / 4  # the iteration reads the blocks' weights
+    assert 0 < many["iteration_written"]["total"] < many["iteration"]
+    spec = PlanSpec(models=m.spec, population=4, rollouts=4, horizon=3, iterations=2)
+    b = rollout_bytes(m, spec)
+    assert b["iteration"] == many["iteration"] and b["steps"] == m.wm.config.num_decode_steps
+    assert b["rollout"] == 2 * 3 * (b["steps"] * b["iteration"] + b["history"])
+
+
 def test_plan_sums_its_parts():
     tok = tok_registry.make_tokenizer("compact", "tiny")
     wm = wm_registry.for_tokenizer("nav", "tiny", tok, 3)

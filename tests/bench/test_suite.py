@@ -209,7 +209,8 @@ def test_ceiling_and_floor(tmp_path):
     assert f["over_floor"] == pytest.approx(0.002) and f["fraction"] == pytest.approx(500)
     assert ceiling.against_floor(0.0, 1.0, 1.0)["over_floor"] is None
     mem = report["ceiling"]["memory"]
-    assert mem["bytes_per_call"] == 2 * mem["array_bytes"] and _positive(mem["gbps"])
+    assert mem["bytes_per_call"] == 2 * mem["passes"] * mem["array_bytes"]
+    assert _positive(mem["gbps"])
     b = ceiling.against_bandwidth(4e9, measured_ms=4.0, gbps=2000.0)  # floor 2 ms
     assert b["floor_ms"] == pytest.approx(2.0) and b["achieved_gbps"] == pytest.approx(1000)
     assert b["over_floor"] == pytest.approx(2.0) and b["fraction"] == pytest.approx(0.5)

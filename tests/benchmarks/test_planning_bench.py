@@ -56,6 +56,11 @@ def test_planning_benchmark_smoke(tmp_path, capsys):
     for name in ("compile_s", "wall_s", "episodes_per_s", "acts_per_s"):
         assert _positive(c[name]), name
     assert 0.0 <= c["success_rate"] <= 1.0
+    # T = 2 acts of a 2-episode chunk, each twice the FLOPs of the one-agent plan above
+    assert math.isclose(c["flops_per_chunk"], 2 * 2 * r["flops"]["total"])
+    assert c["rollout_bytes_per_chunk"] is None  # --no-xla-compiled
+    assert _positive(c["floor"]["fraction"]) and c["memory_floor"]["floor_ms"] is None
+    assert "of the matmul ceiling" in log
 
 
 def test_repeats_budget_and_tokenizer_spec():

@@ -12,9 +12,11 @@ precision, jitted, timed like every other program of the suite (compile excluded
 `against_floor(flops, ms, tflops)` sets a measured time against the time a program of that
 many matmul FLOPs would take at the ceiling of its compute dtype.
 
-The memory ceiling (`bandwidth_ceiling`, in `ceilings(...)["memory"]`): one elementwise
-`x * a + b` over an f32 array of `bandwidth_bytes` (default 1 GiB on an accelerator, 64 MiB on
-CPU), which reads the array once and writes one as large: 2 x the array's bytes a call.
+The memory ceiling (`bandwidth_ceiling`, in `ceilings(...)["memory"]`): `passes` (8)
+elementwise passes `x * a + b` over an f32 array of `bandwidth_bytes` (default 1 GiB on an
+accelerator, 64 MiB on CPU) in one `fori_loop`, each reading the array and writing it back
+in place: 2 x passes x the array's bytes a call (the loop keeps one call's output allocation,
+which on CPU costs page faults, from being the thing timed).
 `against_bandwidth(bytes, ms, gbps)` is the memory counterpart of `against_floor`, for
 programs whose bytes moved (XLA's "bytes accessed") rather than their FLOPs bound them.
 """
@@ -60,19 +62,28 @@ def matmul_ceiling(
     return out
 
 
-def bandwidth_ceiling(array_bytes: int | None = None, *, repeats: int = 20) -> dict[str, Any]:
-    """{"array_bytes", "bytes_per_call", "median_ms", ..., "gbps"}: the device's measured
-    memory bandwidth, from an elementwise pass that reads and writes `array_bytes` each."""
+def bandwidth_ceiling(
+    array_bytes: int | None = None, *, repeats: int = 20, passes: int = 8
+) -> dict[str, Any]:
+    """{"array_bytes", "passes", "bytes_per_call", "median_ms", ..., "gbps"}: the device's
+    measured memory bandwidth, from `passes` elementwise passes over `array_bytes`."""
     array_bytes = default_bandwidth_bytes() if array_bytes is None else array_bytes
     if array_bytes < 4:
         raise ValueError(f"array_bytes must be >= 4 (one f32), got {array_bytes}")
+    if passes < 1:
+        raise ValueError(f"passes must be >= 1, got {passes}")
     x = jnp.ones((array_bytes // 4,), jnp.float32)  # f32 [n]
-    t = timing.timed_program(lambda v: v * 1.5 + 0.25, x, repeats=repeats)
+
+    def sweep(v):  # f32 [n] -> f32 [n], `passes` reads and writes of v
+        return jax.lax.fori_loop(0, passes, lambda _, u: u * 1.5 + 0.25, v)
+
+    t = timing.timed_program(sweep, x, repeats=repeats)
     t.pop("memory")
-    moved = 2 * x.size * 4  # one read, one write
+    moved = 2 * passes * x.size * 4  # a read and a write a pass
     del x
     return {
         "array_bytes": array_bytes,
+        "passes": passes,
         "bytes_per_call": moved,
         **t,
         "gbps": moved / (t["median_ms"] * 1e-3) / 1e9,

@@ -11,6 +11,11 @@ mid-way keeps its per-chunk rate). Memory grows linearly with the chunk: XLA's C
 analysis of the `small` 8-token, T = 32 program puts its temporaries at ~1 GB an episode
 with the full head ([240, 8, 64,000] f32 logits per unmasking iteration) and ~0.4 GB with
 the factorised one, so the default chunk of 32 fits an 80 GB card with either.
+
+Per chunk the record also holds the FLOPs of its T batched acts (`wmplan.bench.flops.plan`
+with `agents` = the chunk) and, unless `--no-xla-compiled`, the bytes their rollouts move
+(`planning.rollout_bytes` at chunk x N x M rows), each against the ceiling measured in the
+same run (`floor`, `memory_floor`; environment steps and rendering are in neither count).
 """
 
 from __future__ import annotations
@@ -21,7 +26,10 @@ from collections.abc import Callable
 import jax
 import numpy as np
 
+from wmplan.bench import ceiling as ceiling_lib
+from wmplan.bench import flops as flops_lib
 from wmplan.bench.models import ModelSpec, build
+from wmplan.bench.planning import PlanSpec, rollout_bytes
 from wmplan.envs import registry as env_registry
 from wmplan.planning import mpc
 from wmplan.planning.agent import Agent
@@ -40,9 +48,11 @@ def bench_closed_loop(
     agent_config,
     options,
     progress: Callable[[dict], None] | None = None,
+    ceiling: dict | None = None,
 ) -> dict:
     """E episodes x T steps of closed-loop MPC on held-out nav layouts (module docstring)
-    with the models of `spec` (`planning.model_spec` of the `--closed-loop-*` flags)."""
+    with the models of `spec` (`planning.model_spec` of the `--closed-loop-*` flags);
+    `ceiling` (`wmplan.bench.ceiling.ceilings`) gives the floors."""
     m = build(spec, args.seed)
     agent = Agent(m.tok, m.tok_params, m.wm, m.wm_params, agent_config, compiler_options=options)
     env = env_registry.make("nav", image_size=agent.image_size, layout_split="heldout")
@@ -64,11 +74,18 @@ def bench_closed_loop(
             halved.append(chunk)
             chunk //= 2
     planned = -(-episodes // chunk)
+    cfg = agent_config
+    moved = None
+    if not getattr(args, "no_xla_compiled", False):
+        sizes = ("population", "elites", "iterations", "rollouts", "horizon")
+        plan = PlanSpec(spec, agents=chunk, **{k: getattr(cfg, k) for k in sizes})
+        moved = rollout_bytes(m, plan)["rollout"]
     head = {
         "preset": spec.size,
         "tokenizer": m.kind,
         "tokens": spec.tokens,
         "head": spec.head,
+        "dtype": spec.dtype,
         "cost": agent_config.cost,
         "population": agent_config.population,
         "rollouts": agent_config.rollouts,
@@ -79,6 +96,9 @@ def bench_closed_loop(
         "planned_chunks": planned,
         "chunk_halved_from": halved,  # chunk sizes that ran out of memory
         "compile_s": compile_s,  # first chunk: compile + one chunk's run
+        "flops_per_chunk": steps * flops_lib.plan(m.tok, m.wm, cfg, agents=chunk).total,
+        "rollout_bytes_per_chunk": steps * moved if moved is not None else None,
+        "ceiling": ceiling,
     }
     if progress is not None:
         progress({**head, "chunks": 0})
@@ -100,6 +120,8 @@ def _summary(head: dict, outs: list, wall: float, planned: int) -> dict:
     nonfinite = np.concatenate([np.asarray(o["all_nonfinite"]) for o in outs])
     chunks = len(outs)
     run_episodes = chunks * chunk
+    ms = wall / chunks * 1e3
+    c = head["ceiling"]
     if run_episodes >= GOAL_EPISODES:
         meets_goal = wall <= GOAL_WALL_S
     else:  # stopped early after the goal's time: not met; too few episodes asked: unknown
@@ -115,6 +137,12 @@ def _summary(head: dict, outs: list, wall: float, planned: int) -> dict:
         "acts_per_s": run_episodes * steps / wall,
         "wall_s_per_1000_episodes": wall * GOAL_EPISODES / run_episodes,
         "meets_goal": meets_goal,  # the goal; None: fewer than 1,000 episodes asked
+        "floor": ceiling_lib.against_floor(
+            head["flops_per_chunk"], ms, ceiling_lib.ceiling_tflops(c, head["dtype"])
+        ),
+        "memory_floor": ceiling_lib.against_bandwidth(
+            head["rollout_bytes_per_chunk"], ms, ceiling_lib.ceiling_gbps(c)
+        ),
         "success_rate": float(success.mean()),  # random weights: not a planning result
         "all_nonfinite_steps": int(nonfinite.sum()),
     }

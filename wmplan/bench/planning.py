@@ -19,7 +19,10 @@ N = 80, K = 5, I = 1, M = 3, H = 8, straight-line plans) is compiled ahead of ti
 Each row also holds the FLOPs per plan counted from the shapes (`wmplan.bench.flops`), XLA's
 count of the loop-free pieces (lowered HLO at the plan's batch and at batch 1, compiled at
 batch 1) as a check, the matmul ceiling measured in the same run (`wmplan.bench.ceiling`),
-the floor = FLOPs / ceiling of the compute dtype and the measured time over it, the compiled
+the floor = FLOPs / ceiling of the compute dtype and the measured time over it; unless
+`--no-xla-compiled`, the bytes the rollouts move (`bytes`, XLA's bytes accessed of one
+unmasking iteration and one history K/V compiled at the plan's rows, times their trip
+counts) against the memory bandwidth measured in the same run (`memory_floor`); the compiled
 act's `memory_analysis()` (temp + argument + output - alias bytes) and, on GPU, the device's
 `peak_bytes_in_use` after the act (a process high-water mark: it is recorded as this plan's
 only when this plan raised it). A configuration that fails (e.g. out of device memory) is
@@ -200,6 +203,18 @@ def xla_checks(m: Models, spec: PlanSpec, st: Settings, shared: dict) -> dict:
     return {"rows": xla.check_nav(m.wm, abstract, spec.rows), **shared["xla_batch1"]}
 
 
+def rollout_bytes(m: Models, spec: PlanSpec) -> dict[str, Any]:
+    """XLA's bytes of the plan's rollouts (`xla.nav_bytes` at the plan's rows): one
+    iteration, one history K/V, and per plan `rollout` = I x H x (S x iteration + history)
+    with S the world model's unmasking steps (encode, decode and the cost are not in it)."""
+    b = xla.nav_bytes(m.wm, jax.eval_shape(lambda: m.wm_params), spec.rows)
+    steps = m.wm.config.num_decode_steps
+    total = None
+    if b["iteration"] is not None and b["history"] is not None:
+        total = spec.iterations * spec.horizon * (steps * b["iteration"] + b["history"])
+    return {**b, "steps": steps, "rollout": total}
+
+
 def bench_plan(m: Models, spec: PlanSpec, st: Settings, shared: dict | None = None) -> dict:
     """One row: act timing, parts, FLOPs, floor, memory (module docstring)."""
     shared = {} if shared is None else shared
@@ -225,6 +240,13 @@ def bench_plan(m: Models, spec: PlanSpec, st: Settings, shared: dict | None = No
         row["device_peak_after"] = peak
         row["floor"] = _floor(f.total, row["act"], m.spec.dtype, st.ceiling)
         row["xla"] = xla_checks(m, spec, st, shared)
+        if st.xla_compiled:
+            row["bytes"] = rollout_bytes(m, spec)
+            row["memory_floor"] = ceiling_lib.against_bandwidth(
+                row["bytes"]["rollout"],
+                row["act"]["median_ms"],
+                ceiling_lib.ceiling_gbps(st.ceiling),
+            )
         if st.breakdown_max_s <= 0:
             row["breakdown_skipped"] = "not asked"
             return row
@@ -368,13 +390,18 @@ def run(args) -> dict:
                       flush=True)  # fmt: skip
 
         print(f"closed loop: {args.closed_loop_episodes} episodes, compiling", flush=True)
-        c = closed_loop.bench_closed_loop(spec, args, cfg.agent_config(), st.options, progress)
+        c = closed_loop.bench_closed_loop(
+            spec, args, cfg.agent_config(), st.options, progress, ceiling
+        )
         report["closed_loop"] = {**c, "partial": False}
+        fl, mf = c["floor"]["fraction"], c["memory_floor"]["fraction"]
         print(
             f"closed loop: {c['episodes_run']} episodes x {c['steps']} steps "
             f"({c['preset']}, {c['tokens']} tokens, {c['cost']}, chunk {c['chunk']}): "
             f"{c['wall_s']:.1f} s after compile ({c['compile_s']:.1f} s), "
             f"{c['episodes_per_s']:.1f} episodes/s, {c['acts_per_s']:.0f} acts/s, "
+            f"{'-' if fl is None else f'{fl:.0%}'} of the matmul ceiling, "
+            f"{'-' if mf is None else f'{mf:.0%}'} of the bandwidth (rollouts), "
             f"goal (1000 in <= 120 s): {c['meets_goal']}",
             flush=True,
         )

@@ -1,7 +1,8 @@
 """The printed table of plan rows (`bench planning`, `bench sweep`): one line a plan with
 the act's median and p10-p90, its parts, TFLOP per plan, the floor (FLOPs / ceiling), the
-measured time over the floor, the fraction of the ceiling reached, XLA's memory analysis and
-the compile time."""
+measured time over the floor, the fraction of the ceiling reached, the GB the rollouts move
+and the fraction of the measured bandwidth that is at the act's time, XLA's memory analysis
+and the compile time."""
 
 from __future__ import annotations
 
@@ -24,13 +25,15 @@ _COLUMNS = (
     "floor ms",
     "x floor",
     "% ceil",
+    "GB roll",
+    "% bw",
     "mem MiB",
     "compile s",
 )
 
 
 def header() -> str:
-    widths = (6, 4, 7, 10, 6, 9, 15, 8, 9, 9, 8, 8, 8, 9, 7, 6, 8, 9)
+    widths = (6, 4, 7, 10, 6, 9, 15, 8, 9, 9, 8, 8, 8, 9, 7, 6, 8, 5, 8, 9)
     return " ".join(
         f"{c:>{w}s}" if i >= 5 else f"{c:{w}s}"
         for i, (c, w) in enumerate(zip(_COLUMNS, widths, strict=True))
@@ -55,11 +58,15 @@ def line(r: dict) -> str:
     mem = r["act"]["memory"]["total"]
     fl = r["floor"]
     pct = fl["fraction"] * 100 if fl["fraction"] is not None else None
+    moved = (r.get("bytes") or {}).get("rollout")
+    bw = (r.get("memory_floor") or {}).get("fraction")
     return (
         f"{lead} {a['median_ms']:9.2f} {spread:>15s} {_ms(p.get('encode')):>8s} "
         f"{_ms(p.get('rollout')):>9s} {_ms(p.get('decode')):>9s} {_ms(p.get('cost')):>8s} "
         f"{_num(r['rest_ms'], '.2f'):>8s} {r['flops']['total'] / 1e12:8.3f} "
         f"{_num(fl['floor_ms'], '.3f'):>9s} {_num(fl['over_floor'], '.1f'):>7s} "
-        f"{_num(pct, '.1f'):>6s} {_num(mem / 2**20 if mem else None, '.0f'):>8s} "
+        f"{_num(pct, '.1f'):>6s} {_num(moved / 1e9 if moved else None, '.2f'):>8s} "
+        f"{_num(bw * 100 if bw is not None else None, '.0f'):>5s} "
+        f"{_num(mem / 2**20 if mem else None, '.0f'):>8s} "
         f"{a['compile_s']:9.1f}"
     )

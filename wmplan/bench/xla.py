@@ -197,24 +197,48 @@ def check_nav(wm: Any, params: Any, batch: int = 1, *, compiled: bool = False) -
     ratio = XLA lowered / analytic (a little above 1: XLA also counts elementwise work).
     """
     cfg = wm.config
+    out = {}
+    for name, fn, args in _nav_pieces(wm, params, batch):
+        analytic = (
+            sum(nav_iteration(cfg, batch).values())
+            if name == "iteration"
+            else nav_history(cfg, batch)
+        )
+        x = xla_flops(fn, *args, compiled=compiled)
+        ratio = x["lowered"] / analytic if x["lowered"] else None
+        out[name] = {"analytic": analytic, **x, "ratio": ratio}
+    return out
+
+
+def _nav_pieces(wm: Any, params: Any, batch: int) -> list[tuple[str, Callable, tuple]]:
+    """[(name, fn, abstract args)] of the two loop-free pieces of a nav rollout at `batch`:
+    one unmasking iteration from the history cache, and the history K/V."""
+    cfg = wm.config
     tau, n = cfg.context, cfg.num_tokens
     history = _abstract((batch, tau, n), jnp.int32)
     tokens = _abstract((batch, n), jnp.int32)
     action = _abstract((batch, cfg.action_dim), jnp.float32)
     cache = jax.eval_shape(history_fn(wm), params, history)
-    out = {}
-    for name, analytic, fn, args in (
-        (
-            "iteration",
-            sum(nav_iteration(cfg, batch).values()),
-            nav_iteration_fn(wm),
-            (params, cache, action, tokens),
-        ),
-        ("history", nav_history(cfg, batch), history_fn(wm), (params, history)),
-    ):
-        x = xla_flops(fn, *args, compiled=compiled)
-        ratio = x["lowered"] / analytic if x["lowered"] else None
-        out[name] = {"analytic": analytic, **x, "ratio": ratio}
+    return [
+        ("iteration", nav_iteration_fn(wm), (params, cache, action, tokens)),
+        ("history", history_fn(wm), (params, history)),
+    ]
+
+
+def nav_bytes(wm: Any, params: Any, batch: int, *, top: int = 8) -> dict[str, Any]:
+    """XLA's bytes accessed of one unmasking iteration and of the history K/V at `batch`
+    (each compiled alone from abstract arguments: nothing is allocated), and the largest
+    tensors the iteration's kernels write: {"iteration", "history", "iteration_written"}.
+
+    A rollout of H frames with S unmasking steps moves about H x (S x iteration + history)
+    bytes; the loop bodies of the real rollout fuse alike (same ops, same shapes).
+    """
+    out: dict[str, Any] = {}
+    for name, fn, args in _nav_pieces(wm, params, batch):
+        compiled = jax.jit(fn).lower(*args).compile()
+        out[name] = bytes_accessed(compiled)
+        if name == "iteration":
+            out["iteration_written"] = hlo_written_bytes(compiled.as_text(), top=top)
     return out
 
 
