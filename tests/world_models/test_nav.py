@@ -200,6 +200,29 @@ def test_cached_logits_match_uncached_and_broadcast(model):
     assert np.ptp(np.asarray(uncached)) > 1e-2  # not a constant output
 
 
+@pytest.mark.parametrize("dtype, tol", [(jnp.float32, 1e-5), (jnp.bfloat16, 2e-2)])
+def test_heads_major_cross_attention_matches_jax(dtype, tol):
+    """The cache's heads-major attention equals `jax.nn.dot_product_attention` on the usual
+    [B, S, H, Dh] layout, and M query rows folded onto one history row equal the broadcast
+    cache."""
+    from wmplan.world_models.nav_net import _attend_heads_major, _cross_attention
+
+    kq, kk, kv = jax.random.split(jax.random.key(3), 3)
+    q = jax.random.normal(kq, (_B * _M, 5, 2, 8)).astype(dtype)  # [Bq, T, H, Dh]
+    k = jax.random.normal(kk, (_B, 12, 2, 8)).astype(dtype)  # [Bk, S, H, Dh]
+    v = jax.random.normal(kv, (_B, 12, 2, 8)).astype(dtype)
+    k_hm, v_hm = jnp.swapaxes(k, 1, 2), jnp.swapaxes(v, 1, 2)  # [Bk, H, S, Dh]
+    ref = jax.nn.dot_product_attention(q[:_B], k, v)
+    got = _attend_heads_major(q[:_B], k_hm, v_hm)
+    assert got.dtype == dtype and got.shape == q[:_B].shape
+    np.testing.assert_allclose(np.float32(got), np.float32(ref), atol=tol, rtol=tol)
+    wide = [jnp.repeat(a, _M, axis=0) for a in (k, v)]  # row b * M + m reads history b
+    ref = jax.nn.dot_product_attention(q, *wide)
+    np.testing.assert_allclose(
+        np.float32(_cross_attention(q, k_hm, v_hm)), np.float32(ref), atol=tol, rtol=tol
+    )
+
+
 def test_history_action_and_time_change_logits(full):
     _, _, perturbed, forward, _ = full
     history, action, tokens, history_mask = _inputs(4)

@@ -213,7 +213,7 @@ class NavWorldModel:
           history_mask: optional bool [Bh, tau, N]; True positions are replaced by the mask id.
 
         Returns:
-          `HistoryCache` with k, v [L, Bh, tau * N, H, Dh]; it serves any query batch
+          `HistoryCache` with k, v: L arrays [Bh, H, tau * N, Dh]; it serves any query batch
           B = Bh * M (row b * M + m attends to history row b).
         """
         history = self._history(history)
@@ -237,7 +237,7 @@ class NavWorldModel:
         action f32 [B, A] and tokens int [B, N] (mask id where unknown) with B a multiple of
         the cache's batch; rel_time f32 [] or [B] (default 1.0).
         """
-        action = self._action(action, cache.k.shape[1])
+        action = self._action(action, cache.batch)
         b = action.shape[0]
         tokens = self._tokens(tokens, b, "tokens", allow_mask=True)
         out = self.net.apply(
@@ -378,7 +378,7 @@ class NavWorldModel:
         cfg = self.config
         steps = cfg.num_decode_steps if steps is None else steps
         temperature = cfg.temperature if temperature is None else temperature
-        action = self._action(action, cache.k.shape[1])
+        action = self._action(action, cache.batch)
         b = action.shape[0]
         rel_time = self._rel_time(rel_time, b)
 

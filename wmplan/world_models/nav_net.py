@@ -14,6 +14,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 from flax import struct
+from jax import lax
 
 from wmplan.nn.layers import (
     AdaLNModulation,
@@ -31,33 +32,64 @@ _TIME_FEATURES = 256
 
 @struct.dataclass
 class HistoryCache:
-    """Per-layer cross-attention keys/values of a history window (S = tau * N)."""
+    """Per-layer cross-attention keys/values of a history window (S = tau * N): one array a
+    layer (slicing a stacked [L, ...] array would copy it for every read), heads-major (the
+    layout both attention matmuls read without a copy: batch dims Bh, H leading)."""
 
-    k: jax.Array  # f32/bf16 [L, Bh, S, H, Dh]
-    v: jax.Array  # f32/bf16 [L, Bh, S, H, Dh]
+    k: tuple[jax.Array, ...]  # L x f32/bf16 [Bh, H, S, Dh]
+    v: tuple[jax.Array, ...]  # L x f32/bf16 [Bh, H, S, Dh]
+
+    @property
+    def batch(self) -> int:
+        """Bh, the number of history rows."""
+        return self.k[0].shape[0]
+
+
+def _attend_heads_major(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
+    """softmax(q k^T / sqrt(Dh)) v for q [B, T, H, Dh] and a heads-major k, v [B, H, S, Dh]
+    -> [B, T, H, Dh]; logits and softmax in float32 (bf16 inputs multiply at bf16 into f32),
+    as `jax.nn.dot_product_attention`'s XLA path computes them.
+
+    With K/V in `jax.nn.dot_product_attention`'s [B, S, H, Dh] the batched matmuls need
+    (B, H) leading, and XLA re-lays both out on every call: 2 copies of the cache a layer and
+    unmasking iteration (12 of [240, 6, 64, 32] f32 a `small` iteration at the CEM batch, a
+    fifth of the bytes its kernels write, CPU compile). Cached heads-major, one array a
+    layer, they are read as they are; only the T-token query and output are transposed.
+    """
+    precision = lax.DotAlgorithmPreset.BF16_BF16_F32 if q.dtype == jnp.bfloat16 else None
+    logits = jnp.einsum(
+        "bthd,bhsd->bhts", q, k, precision=precision, preferred_element_type=jnp.float32
+    )  # f32 [B, H, T, S]
+    probs = jax.nn.softmax(logits * (q.shape[-1] ** -0.5), axis=-1).astype(v.dtype)
+    return jnp.einsum("bhts,bhsd->bthd", probs, v)
 
 
 def _cross_attention(
     q: jax.Array, k: jax.Array, v: jax.Array, implementation: str | None = None
 ) -> jax.Array:
-    """q [Bq, T, H, Dh] to k, v [Bk, S, H, Dh] with Bq = Bk * M (row b * M + m reads row b).
+    """q [Bq, T, H, Dh] to heads-major k, v [Bk, H, S, Dh] with Bq = Bk * M (row b * M + m
+    reads row b) -> [Bq, T, H, Dh].
 
     The M query rows that share a history are folded into the query axis, [Bk, M * T, ...]:
     exact (cross-attention has no mask across queries) and K/V are never copied.
+    `implementation="cudnn"` runs cuDNN's fused kernel, which takes [B, S, H, Dh] K/V.
     """
     bq, t, h, d = q.shape
     bk = k.shape[0]
-    if bq == bk:
-        return dot_product_attention(q, k, v, implementation=implementation)
-    q = q.reshape(bk, (bq // bk) * t, h, d)
-    out = dot_product_attention(q, k, v, implementation=implementation)
+    if bq != bk:
+        q = q.reshape(bk, (bq // bk) * t, h, d)
+    if implementation in (None, "xla"):
+        out = _attend_heads_major(q, k, v)
+    else:
+        k, v = jnp.swapaxes(k, 1, 2), jnp.swapaxes(v, 1, 2)  # [Bk, S, H, Dh]
+        out = dot_product_attention(q, k, v, implementation=implementation)
     return out.reshape(bq, t, h, d)
 
 
 class CDiTBlock(nn.Module):
     """adaLN-Zero self-attention, cross-attention to the history, FFN (nav.py's docstring).
 
-    `history_kv(h [Bh, S, C]) -> (k, v) [Bh, S, H, Dh]`;
+    `history_kv(h [Bh, S, C]) -> (k, v) [Bh, H, S, Dh]` (heads-major, `HistoryCache`);
     `__call__(x [B, N, C], cond [B, C], k, v) -> [B, N, C]` with B a multiple of Bh.
     """
 
@@ -81,7 +113,8 @@ class CDiTBlock(nn.Module):
 
     def history_kv(self, h: jax.Array) -> tuple[jax.Array, jax.Array]:
         kv = self.history_proj(self.history_norm(h))  # [Bh, S, 2, H, Dh]
-        return kv[:, :, 0], kv[:, :, 1]
+        kv = jnp.transpose(kv, (2, 0, 3, 1, 4))  # [2, Bh, H, S, Dh], once per history
+        return kv[0], kv[1]
 
     def __call__(self, x: jax.Array, cond: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
         s_sa, c_sa, g_sa, s_ca, c_ca, g_ca, s_ff, c_ff, g_ff = self.modulation(cond)
@@ -125,19 +158,24 @@ class NavCDiT(nn.Module):
         self.final_norm = nn.LayerNorm(use_scale=False, use_bias=False, dtype=dtype)
         self.head = nn.Dense(self.out_dim, dtype=dtype, kernel_init=nn.initializers.zeros)
 
-    def history_kv(self, history: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """history i32 [Bh, tau, N] -> (k, v) each [L, Bh, tau * N, H, Dh]."""
+    def history_kv(self, history: jax.Array) -> tuple[tuple[jax.Array, ...], ...]:
+        """history i32 [Bh, tau, N] -> (k, v), each L arrays [Bh, H, tau * N, Dh]."""
         bh, tau, n = history.shape
         pos = self.token_pos[None, :] + self.frame_pos[:tau, None]  # f32 [tau, N, C]
         h = self.token_embed(history) + pos.astype(self.dtype)
         h = h.reshape(bh, tau * n, self.dim)
         kvs = [block.history_kv(h) for block in self.blocks]
-        return jnp.stack([k for k, _ in kvs]), jnp.stack([v for _, v in kvs])
+        return tuple(k for k, _ in kvs), tuple(v for _, v in kvs)
 
     def future_logits(
-        self, tokens: jax.Array, action: jax.Array, rel_time: jax.Array, k: jax.Array, v: jax.Array
+        self,
+        tokens: jax.Array,
+        action: jax.Array,
+        rel_time: jax.Array,
+        k: tuple[jax.Array, ...],
+        v: tuple[jax.Array, ...],
     ) -> jax.Array:
-        """tokens i32 [B, N], action f32 [B, A], rel_time f32 [B], k/v [L, Bh, S, H, Dh]."""
+        """tokens i32 [B, N], action f32 [B, A], rel_time f32 [B], k/v L x [Bh, H, S, Dh]."""
         pos = self.token_pos + self.frame_pos[self.context]  # f32 [N, C]
         x = self.token_embed(tokens) + pos.astype(self.dtype)  # [B, N, C]
         time = timestep_embedding(rel_time, _TIME_FEATURES).astype(self.dtype)
