@@ -1,5 +1,6 @@
 # Sourced by callN.sh from the repository root on the device: wheels -> /tmp/site, the
 # committed tree (.whl/src.tar) -> /tmp/src, CUDA; then works in /tmp/src.
+ROOT=$PWD  # the carried checkout (.whl/); the call works in /tmp/src
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site $PWD/.whl/*.whl >/dev/null 2>&1
 rm -rf /tmp/src; mkdir -p /tmp/src && tar xf .whl/src.tar -C /tmp/src
 export PYTHONPATH=/tmp/site:/tmp/src PYTHONUNBUFFERED=1 JAX_PLATFORMS=cuda TQDM_DISABLE=1
