@@ -231,7 +231,9 @@ def nav_bytes(wm: Any, params: Any, batch: int, *, top: int = 8) -> dict[str, An
     tensors the iteration's kernels write: {"iteration", "history", "iteration_written"}.
 
     A rollout of H frames with S unmasking steps moves about H x (S x iteration + history)
-    bytes; the loop bodies of the real rollout fuse alike (same ops, same shapes).
+    bytes; the loop bodies of the real rollout fuse alike (same ops, same shapes). XLA counts
+    a gather as reading its whole operand, so the token-embedding table is in both counts in
+    full although a lookup reads only its rows.
     """
     out: dict[str, Any] = {}
     for name, fn, args in _nav_pieces(wm, params, batch):
