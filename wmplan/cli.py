@@ -318,6 +318,40 @@ def _cmd_eval_world_model(args) -> int:
     return 0
 
 
+def _cmd_eval_idm(args) -> int:
+    import json
+    import os
+
+    from wmplan.train.idm import evaluate_idm
+
+    rows = []
+    print(f"{'run':40s} {'tokens':>6s} {'pairs':>6s} {'L1':>8s} {'R2':>7s}")
+    for run in args.runs:
+        metrics = evaluate_idm(  # checks the run first: "run_dir: no config.json in ..."
+            run, args.data, steps=args.steps, batch_size=args.batch_size, seed=args.seed
+        )
+        config = json.loads((pathlib.Path(run) / "config.json").read_text())
+        row = {
+            "run": str(run),
+            "tokenizer_run": config["tokenizer_run"],
+            "num_tokens": config["idm"]["num_tokens"],
+            **metrics,
+        }
+        rows.append(row)
+        print(
+            f"{str(run)[-40:]:40s} {row['num_tokens']:6d} {row['pairs']:6d} "
+            f"{row['l1']:8.4f} {row['r2']:7.3f}"
+        )
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    report = {"data": str(args.data), "steps": args.steps, "seed": args.seed, "results": rows}
+    tmp = out / "idm_eval.json.tmp"
+    tmp.write_text(json.dumps(report, indent=1))
+    os.replace(tmp, out / "idm_eval.json")  # never a half-written file
+    print("wrote", out / "idm_eval.json")
+    return 0
+
+
 def _cmd_quickstart(args) -> int:
     import dataclasses
 
@@ -467,6 +501,14 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--windows", type=int, default=64, help="held-out windows")
     e.add_argument("--steps", type=int, default=None, help="compact decoding steps")
     e.set_defaults(fn=_cmd_eval_world_model)
+    e = esub.add_parser("idm", help="L1 and R^2 of the IDM's predicted actions (CompACT Tab. 3)")
+    e.add_argument("runs", nargs="+", help="IDM run directories (`train idm --out`)")
+    e.add_argument("--data", required=True, help="held-out dataset directory")
+    e.add_argument("--out", required=True, help="folder for idm_eval.json")
+    e.add_argument("--steps", type=int, default=None, help="DDPM sampling steps")
+    e.add_argument("--batch-size", type=int, default=256, help="frame pairs per call")
+    e.add_argument("--seed", type=int, default=0, help="seeds the sampler")
+    e.set_defaults(fn=_cmd_eval_idm)
 
     s = sub.add_parser(
         "quickstart",

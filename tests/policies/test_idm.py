@@ -172,7 +172,7 @@ def test_action_metrics_by_hand():
 
 
 @pytest.mark.slow
-def test_train_idm_runs_reloads_and_evaluates(tmp_path_factory):
+def test_train_idm_runs_reloads_and_evaluates(tmp_path_factory, capsys):
     # Reuses the session's tiny dataset + tokenizer (tests/data/test_tokens.py), built once per
     # test process (~45 s on 2 cores when this test happens to be the first to need it).
     from tests.data.test_tokens import ACTION_DIM, tiny_world
@@ -201,3 +201,18 @@ def test_train_idm_runs_reloads_and_evaluates(tmp_path_factory):
         np.testing.assert_array_equal(a, b)
     metrics = evaluate_idm(out, world.heldout, steps=5, batch_size=16)
     assert np.isfinite(metrics["l1"]) and np.isfinite(metrics["r2"]) and metrics["pairs"] > 0
+
+    # `wmplan eval idm`: the same numbers (same seed), in idm_eval.json; a folder that is not
+    # an IDM run is an error that names the argument
+    from wmplan import cli
+
+    report_dir = tmp_path_factory.mktemp("idm_eval")
+    argv = ["eval", "idm", str(out), "--data", str(world.heldout), "--out", str(report_dir)]
+    assert cli.main([*argv, "--steps", "5", "--batch-size", "16"]) == 0
+    (row,) = json.loads((report_dir / "idm_eval.json").read_text())["results"]
+    assert row["l1"] == pytest.approx(metrics["l1"]) and row["r2"] == pytest.approx(metrics["r2"])
+    assert row["pairs"] == metrics["pairs"] and row["num_tokens"] == idm.config.num_tokens
+    assert not list(report_dir.glob("*.tmp"))
+    not_a_run = [str(report_dir), "--data", str(world.heldout), "--out", str(report_dir)]
+    assert cli.main(["eval", "idm", *not_a_run]) == 2
+    assert "run_dir: no config.json" in capsys.readouterr().err
