@@ -76,7 +76,7 @@ def bench_closed_loop(
     planned = -(-episodes // chunk)
     cfg = agent_config
     moved = None
-    if not getattr(args, "no_xla_compiled", False):
+    if not args.no_xla_compiled:
         sizes = ("population", "elites", "iterations", "rollouts", "horizon")
         plan = PlanSpec(spec, agents=chunk, **{k: getattr(cfg, k) for k in sizes})
         moved = rollout_bytes(m, plan)["rollout"]
@@ -98,7 +98,8 @@ def bench_closed_loop(
         "compile_s": compile_s,  # first chunk: compile + one chunk's run
         "flops_per_chunk": steps * flops_lib.plan(m.tok, m.wm, cfg, agents=chunk).total,
         "rollout_bytes_per_chunk": steps * moved if moved is not None else None,
-        "ceiling": ceiling,
+        "ceiling_tflops": ceiling_lib.ceiling_tflops(ceiling, spec.dtype),  # None: unmeasured
+        "ceiling_gbps": ceiling_lib.ceiling_gbps(ceiling),
     }
     if progress is not None:
         progress({**head, "chunks": 0})
@@ -121,7 +122,6 @@ def _summary(head: dict, outs: list, wall: float, planned: int) -> dict:
     chunks = len(outs)
     run_episodes = chunks * chunk
     ms = wall / chunks * 1e3
-    c = head["ceiling"]
     if run_episodes >= GOAL_EPISODES:
         meets_goal = wall <= GOAL_WALL_S
     else:  # stopped early after the goal's time: not met; too few episodes asked: unknown
@@ -137,11 +137,9 @@ def _summary(head: dict, outs: list, wall: float, planned: int) -> dict:
         "acts_per_s": run_episodes * steps / wall,
         "wall_s_per_1000_episodes": wall * GOAL_EPISODES / run_episodes,
         "meets_goal": meets_goal,  # the goal; None: fewer than 1,000 episodes asked
-        "floor": ceiling_lib.against_floor(
-            head["flops_per_chunk"], ms, ceiling_lib.ceiling_tflops(c, head["dtype"])
-        ),
+        "floor": ceiling_lib.against_floor(head["flops_per_chunk"], ms, head["ceiling_tflops"]),
         "memory_floor": ceiling_lib.against_bandwidth(
-            head["rollout_bytes_per_chunk"], ms, ceiling_lib.ceiling_gbps(c)
+            head["rollout_bytes_per_chunk"], ms, head["ceiling_gbps"]
         ),
         "success_rate": float(success.mean()),  # random weights: not a planning result
         "all_nonfinite_steps": int(nonfinite.sum()),
