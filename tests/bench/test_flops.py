@@ -136,6 +136,11 @@ def test_hlo_written_bytes():
     got = xla.hlo_written_bytes(text, top=2)
     assert got["total"] == 16 + 32 + 16 and got["instructions"] == 3
     assert got["by_shape"] == [["bf16[2,8]", 32, 1], ["f32[4]", 16, 1]]
+    # operands + outputs: the fusion reads a (16) and writes f (16); the custom call reads f
+    # (16) and writes 48; the fused insides and the root tuple count nothing
+    assert xla.hlo_accessed_bytes(text) == (16 + 16) + (16 + 48)
+    # on a real compile it is XLA's own count wherever that one is exact (no gathers, slices)
+    assert xla.hlo_accessed_bytes(c.as_text()) == xla.bytes_accessed(c)
 
 
 def test_rollout_bytes():

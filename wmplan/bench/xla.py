@@ -106,12 +106,23 @@ def _result_shapes(rhs: str) -> tuple[list[tuple[str, str]], str]:
     return _ARRAY.findall(shapes), op.group(1) if op else ""
 
 
+def _inner_computations(hlo_text: str) -> set[str]:
+    """Names of the computations that run inside one kernel: fusion bodies (`calls=` of a
+    `fusion`: XLA's `fused_computation*`, a GPU's `gemm_fusion_*_computation`, ...) and the
+    scalar computations of reductions, sorts and scatters (`to_apply=`)."""
+    inner = set(re.findall(r"to_apply=%?([\w.\-]+)", hlo_text))
+    for line in hlo_text.splitlines():
+        if " fusion(" in line:
+            inner.update(re.findall(r"calls=%?([\w.\-]+)", line))
+    return inner
+
+
 def hlo_written_bytes(hlo_text: str, *, top: int = 8) -> dict[str, Any]:
     """{"total", "instructions", "by_shape": [[shape, bytes, count], ...]} of the outputs of
-    the top-level instructions of compiled HLO text (not inside fused computations;
-    nor in the scalar computations of reductions, `to_apply=`; parameters, constants, tuples
-    and bitcasts write nothing), the `top` largest shapes."""
-    appliers = set(re.findall(r"to_apply=%?([\w.\-]+)", hlo_text))
+    the top-level instructions of compiled HLO text (not inside fusions or the scalar
+    computations of reductions, `_inner_computations`; parameters, constants, tuples and
+    bitcasts write nothing), the `top` largest shapes."""
+    inner = _inner_computations(hlo_text)
     by_shape: dict[str, list[int]] = {}
     computation = ""
     for line in hlo_text.splitlines():
@@ -119,7 +130,7 @@ def hlo_written_bytes(hlo_text: str, *, top: int = 8) -> dict[str, Any]:
         if header and not line[:1].isspace():
             computation = header.group(1)
             continue
-        if "fused" in computation or "wrapped" in computation or computation in appliers:
+        if computation in inner:
             continue
         m = _ASSIGN.match(line)
         if not m:
@@ -138,6 +149,40 @@ def hlo_written_bytes(hlo_text: str, *, top: int = 8) -> dict[str, Any]:
         "instructions": sum(n for _, n in by_shape.values()),
         "by_shape": [[k, b, n] for k, (b, n) in ranked[:top]],
     }
+
+
+_CONTROL = ("while", "call", "conditional")  # their bodies' instructions are counted instead
+
+
+def hlo_accessed_bytes(hlo_text: str) -> int:
+    """Operand + output bytes of every top-level instruction of compiled HLO text (the scope
+    of `hlo_written_bytes`; control flow counted through its bodies): XLA's "bytes accessed"
+    rebuilt from the text, for backends whose cost analysis gives none (a deviceless GPU
+    compile). Each operand counts in full, as XLA's own count does (a fusion that reads a
+    slice or a gather's rows is over-counted)."""
+    inner = _inner_computations(hlo_text)
+    sizes: dict[str, int] = {}
+    total, computation = 0, ""
+    for line in hlo_text.splitlines():
+        header = _COMPUTATION.match(line)
+        if header and not line[:1].isspace():
+            computation = header.group(1)
+            continue
+        m = re.match(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*(.*)$", line)
+        if not m:
+            continue
+        name, rhs = m.groups()
+        shapes, op = _result_shapes(rhs)
+        size = sum(math.prod(_dims(d)) * _DTYPE_BYTES.get(t, 4) for t, d in shapes)
+        sizes[name] = size
+        if computation in inner:
+            continue
+        if op in _NOT_WRITTEN or op in _CONTROL:
+            continue
+        args = re.search(re.escape(op) + r"\((.*?)\)", rhs)
+        operands = re.findall(r"%([\w.\-]+)", args.group(1)) if args else []
+        total += size + sum(sizes.get(o, 0) for o in operands)
+    return total
 
 
 def bytes_accessed(compiled: Any) -> float | None:
