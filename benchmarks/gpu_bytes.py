@@ -8,7 +8,8 @@ history cache, one history K/V) at the plan's rows and counts, from the HLO text
 bytes every top-level kernel reads and writes (`hlo_accessed_bytes`; the deviceless compile
 has no cost analysis) and what it writes (`hlo_written_bytes`). A plan of H frames with S
 unmasking steps moves about H x (S x iteration + history); at the target's memory bandwidth
-that is the plan's memory floor.
+that is the plan's memory floor. With `--train target compact` it counts the tokenizers'
+training step instead (`wmplan bench train`'s program).
 
 Needs the CUDA plugin of the installed jax next to it, e.g.
 
@@ -117,6 +118,61 @@ def count(size: str, tokens: int, rows: int, dtype: str, head: str, mesh) -> dic
     return row
 
 
+def count_train(what: str, size: str, tokens: int, dtype: str, batch: int, mesh) -> dict:
+    """Bytes of one training step of a tokenizer (`what` = "target" | "compact"), the
+    trainers' own step as `wmplan bench train` compiles it (loss, gradients, AdamW)."""
+    import functools
+
+    import jax
+    import numpy as np
+
+    from wmplan.bench import xla
+    from wmplan.bench.models import ModelSpec, tokenizer_spec
+    from wmplan.bench.training import _loss_and_batch
+    from wmplan.tokenizers import registry
+    from wmplan.train.loop import train_step
+    from wmplan.train.optim import make_optimizer
+    from wmplan.train.runs import optim_config
+    from wmplan.train.state import TrainState
+    from wmplan.train.tokenizer import TokenizerRun
+
+    preset = ModelSpec(size=size, tokens=tokens, dtype=dtype).tok_preset
+    if what == "target":
+        tok = registry.make_tokenizer("target", preset, dtype=dtype)
+    else:
+        kind, overrides = tokenizer_spec(preset, tokens, dtype)
+        tok = registry.make_tokenizer(kind, preset, **overrides)
+    init, loss, trainable, data, flops = _loss_and_batch(
+        what, tok, None, batch, np.random.default_rng(0)
+    )
+    tx = make_optimizer(optim_config(TokenizerRun(kind=what, preset=preset)), trainable)
+    key = jax.random.key(0)
+    state = jax.eval_shape(lambda: TrainState.create(init(key), tx, key, ema=False))
+    replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    on_gpu = lambda t: jax.tree.map(  # noqa: E731
+        lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=replicated), t
+    )
+    step = functools.partial(train_step, tx=tx, loss_fn=loss, ema_decay=0.0)
+    lowered = jax.jit(step, donate_argnums=0).lower(
+        on_gpu(state), on_gpu(jax.eval_shape(lambda: data))
+    )
+    text = lowered.compile().as_text()
+    written = xla.hlo_written_bytes(text, top=6)
+    return {
+        "train": what,
+        "size": size,
+        "tokens": int(tok.num_tokens),
+        "dtype": dtype,
+        "batch": batch,
+        "flops": flops,
+        "accessed": xla.hlo_accessed_bytes(text),
+        "written": written["total"],
+        "kernels": written["instructions"],
+        "largest_written": written["by_shape"],
+        "floor_ms": xla.hlo_accessed_bytes(text) / H100_BANDWIDTH * 1e3,
+    }
+
+
 def main(argv: list[str] | None = None) -> list[dict]:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--presets", nargs="+", default=["small"])
@@ -124,10 +180,31 @@ def main(argv: list[str] | None = None) -> list[dict]:
     p.add_argument("--rows", type=int, nargs="+", default=[240], help="N x M (x agents)")
     p.add_argument("--dtype", choices=["float32", "bfloat16"], default="bfloat16")
     p.add_argument("--head", choices=["full", "factorized"], default="factorized")
+    p.add_argument(
+        "--train",
+        nargs="+",
+        choices=["target", "compact"],
+        default=None,
+        help="count these tokenizers' training step instead (batch --batch-size)",
+    )
+    p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--out", default=None, help="JSON file for the rows")
     args = p.parse_args(argv)
     mesh = gpu_mesh()
     rows = []
+    for what in args.train or []:
+        for size in args.presets:
+            r = count_train(what, size, args.tokens[0], args.dtype, args.batch_size, mesh)
+            rows.append(r)
+            print(
+                f"train {what:8s} {size:6s} {r['dtype']:9s} batch {r['batch']}: "
+                f"{r['accessed'] / 1e9:.1f} GB a step ({r['floor_ms']:.1f} ms at the bandwidth), "
+                f"{r['written'] / 1e9:.1f} GB written by {r['kernels']} kernels; largest "
+                + ", ".join(f"{s} x{c}" for s, _, c in r["largest_written"][:3]),
+                flush=True,
+            )
+    if args.train:
+        args.presets = []  # the training counts only
     print(f"{'size':6s} {'tok':>4s} {'rows':>6s} {'iter GB':>8s} {'hist GB':>8s} "
           f"{'kernels':>7s} {'plan GB':>8s} {'floor ms':>9s}  largest written")  # fmt: skip
     for size in args.presets:

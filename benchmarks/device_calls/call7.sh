@@ -3,8 +3,8 @@ CALL=7; source "$(dirname "$0")/env.sh"
 # On 2026-12-22 fit trained CompACT-16 at 29.6 steps/s and the target tokenizer at 59.3 with
 # alike FLOPs (1.87 / 1.76 TFLOP a step at batch 64): CompACT at half the FLOP rate. Its
 # decoder attends over 272 tokens, so time f32, bf16 and bf16 with cuDNN fused attention;
-# the rows carry each step's bytes against the bandwidth measured in the same run (on CPU
-# both steps count ~2.2x apart in bytes, as in rate).
+# the rows carry each step's bytes against the bandwidth measured in the same run (counted
+# without a GPU: 69 GB a CompACT step, 22 GB a target one, in bf16 -40 % / -47 %).
 D=/tmp/t7; mkdir -p $D
 timeout 150 $B train --what target compact --preset small --tokens 16 --batch-size 64 --out $D/train_f32.json > $OUT/bench7.log 2>&1
 timeout 150 $B train --what target compact --preset small --tokens 16 --batch-size 64 --dtype bfloat16 --out $D/train_bf16.json >> $OUT/bench7.log 2>&1

@@ -34,3 +34,8 @@ def test_gpu_bytes_runs_or_says_what_it_needs(tmp_path):
         assert row[piece]["accessed"] > row[piece]["written"] > 0
     per_frame = row["steps"] * row["iteration"]["accessed"] + row["history"]["accessed"]
     assert row["plan_accessed"] == row["horizon"] * per_frame
+    train = [*argv[:2], "--train", "target", "--presets", "tiny", "--batch-size", "2"]
+    done = subprocess.run([*train, "--out", str(out)], capture_output=True, text=True, env=env)
+    assert done.returncode == 0, done.stderr[-2000:]
+    (row,) = json.loads(out.read_text())["rows"]
+    assert row["train"] == "target" and row["accessed"] > row["written"] > 0
