@@ -84,6 +84,14 @@ def gpu_mesh(target_config: str = H100):
     return topologies.make_mesh(topology, (1,), ("x",))
 
 
+def on_mesh(tree, mesh):
+    """Abstract arguments (ShapeDtypeStructs) replicated on the mesh's device."""
+    import jax
+
+    replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
+    return jax.tree.map(lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=replicated), tree)
+
+
 def count(size: str, tokens: int, rows: int, dtype: str, head: str, mesh) -> dict:
     """Bytes of one iteration and one history K/V of the nav world model, compiled for the
     mesh's GPU at `rows`, and the per-plan total H x (S x iteration + history)."""
@@ -96,13 +104,9 @@ def count(size: str, tokens: int, rows: int, dtype: str, head: str, mesh) -> dic
     _, tok = build_tokenizer(spec)
     wm = build_world_model(spec, tok)
     params = jax.eval_shape(wm.init, jax.random.key(0))
-    replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
     row = {"size": size, "tokens": tokens, "rows": rows, "dtype": dtype, "head": head}
     for name, fn, args in xla._nav_pieces(wm, params, rows):
-        args = jax.tree.map(
-            lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=replicated), args
-        )
-        text = jax.jit(fn).lower(*args).compile().as_text()
+        text = jax.jit(fn).lower(*on_mesh(args, mesh)).compile().as_text()
         written = xla.hlo_written_bytes(text, top=6)
         row[name] = {
             "accessed": xla.hlo_accessed_bytes(text),
@@ -148,16 +152,12 @@ def count_train(what: str, size: str, tokens: int, dtype: str, batch: int, mesh)
     tx = make_optimizer(optim_config(TokenizerRun(kind=what, preset=preset)), trainable)
     key = jax.random.key(0)
     state = jax.eval_shape(lambda: TrainState.create(init(key), tx, key, ema=False))
-    replicated = jax.sharding.NamedSharding(mesh, jax.sharding.PartitionSpec())
-    on_gpu = lambda t: jax.tree.map(  # noqa: E731
-        lambda s: jax.ShapeDtypeStruct(s.shape, s.dtype, sharding=replicated), t
-    )
     step = functools.partial(train_step, tx=tx, loss_fn=loss, ema_decay=0.0)
     lowered = jax.jit(step, donate_argnums=0).lower(
-        on_gpu(state), on_gpu(jax.eval_shape(lambda: data))
+        on_mesh(state, mesh), on_mesh(jax.eval_shape(lambda: data), mesh)
     )
     text = lowered.compile().as_text()
-    written = xla.hlo_written_bytes(text, top=6)
+    written, accessed = xla.hlo_written_bytes(text, top=6), xla.hlo_accessed_bytes(text)
     return {
         "train": what,
         "size": size,
@@ -165,11 +165,11 @@ def count_train(what: str, size: str, tokens: int, dtype: str, batch: int, mesh)
         "dtype": dtype,
         "batch": batch,
         "flops": flops,
-        "accessed": xla.hlo_accessed_bytes(text),
+        "accessed": accessed,
         "written": written["total"],
         "kernels": written["instructions"],
         "largest_written": written["by_shape"],
-        "floor_ms": xla.hlo_accessed_bytes(text) / H100_BANDWIDTH * 1e3,
+        "floor_ms": accessed / H100_BANDWIDTH * 1e3,
     }
 
 
