@@ -11,11 +11,11 @@ rm -rf /tmp/base; mkdir -p /tmp/base && tar xf $ROOT/.whl/src_base.tar -C /tmp/b
 base() { (cd /tmp/base && PYTHONPATH=/tmp/site:/tmp/base "$@"); }
 S8="planning --costs latent --dtype bfloat16 --preset small --tokens 8 --heads factorized --breakdown-max-s 0"
 P16="planning --costs latent --dtype bfloat16 --preset paper --tokens 16 --heads factorized --breakdown-max-s 0"
-base timeout 60 $B $S8 --out $D/small8_base1.json > $OUT/bench8.log 2>&1
-timeout 60 $B planning --costs latent --dtype bfloat16 --preset small --tokens 8 --heads factorized --breakdown-max-s 0 --out $D/small8_new1.json >> $OUT/bench8.log 2>&1
-base timeout 60 $B $S8 --out $D/small8_base2.json >> $OUT/bench8.log 2>&1
-timeout 60 $B planning --costs latent --dtype bfloat16 --preset small --tokens 8 --heads factorized --breakdown-max-s 0 --out $D/small8_new2.json >> $OUT/bench8.log 2>&1
-base timeout 90 $B $P16 --out $D/paper16_base.json >> $OUT/bench8.log 2>&1
-timeout 90 $B planning --costs latent --dtype bfloat16 --preset paper --tokens 16 --heads factorized --breakdown-max-s 0 --out $D/paper16_new.json >> $OUT/bench8.log 2>&1
+base timeout 75 $B $S8 --out $D/small8_base1.json > $OUT/bench8.log 2>&1
+timeout 75 $B planning --costs latent --dtype bfloat16 --preset small --tokens 8 --heads factorized --breakdown-max-s 0 --out $D/small8_new1.json >> $OUT/bench8.log 2>&1
+base timeout 75 $B $S8 --out $D/small8_base2.json >> $OUT/bench8.log 2>&1
+timeout 75 $B planning --costs latent --dtype bfloat16 --preset small --tokens 8 --heads factorized --breakdown-max-s 0 --out $D/small8_new2.json >> $OUT/bench8.log 2>&1
+base timeout 130 $B $P16 --out $D/paper16_base.json >> $OUT/bench8.log 2>&1
+timeout 130 $B planning --costs latent --dtype bfloat16 --preset paper --tokens 16 --heads factorized --breakdown-max-s 0 --out $D/paper16_new.json >> $OUT/bench8.log 2>&1
 tar czf $OUT/ab8.tgz -C /tmp ab8
 grep -v Delay $OUT/bench8.log | grep -E "^(small|paper)|rror|no .whl" | tail -12
