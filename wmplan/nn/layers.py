@@ -58,6 +58,23 @@ def _broadcast_mask(mask: jax.Array | None) -> jax.Array | None:
     raise ValueError(f"mask must have shape [T, S], [B, T, S] or [B, H, T, S]; got {mask.shape}")
 
 
+ATTENTION_IMPLEMENTATIONS = ("xla", "cudnn")
+
+
+def check_attention(owner: str, implementation: str, dtype: str) -> None:
+    """Validates a config's `attention` field ("xla" | "cudnn") against its compute dtype:
+    cuDNN's fused kernel takes half-precision inputs. `owner` names the config in errors."""
+    if implementation not in ATTENTION_IMPLEMENTATIONS:
+        raise ValueError(
+            f"{owner}.attention must be one of {ATTENTION_IMPLEMENTATIONS}; got {implementation!r}"
+        )
+    if implementation == "cudnn" and dtype != "bfloat16":
+        raise ValueError(
+            f'{owner}.attention="cudnn" needs dtype="bfloat16" (cuDNN fused attention '
+            f"takes half-precision inputs); got dtype={dtype!r}"
+        )
+
+
 def dot_product_attention(
     q: jax.Array,
     k: jax.Array,

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 
+from wmplan.nn.layers import check_attention
 from wmplan.tokenizers import target as target_lib
 from wmplan.tokenizers.backbones import ViTConfig
 from wmplan.tokenizers.fsq import FSQ
@@ -17,7 +18,6 @@ from wmplan.world_models import maskgit
 
 PRESETS = ("tiny", "small", "paper")
 _DTYPES = ("float32", "bfloat16")
-_ATTENTION = ("xla", "cudnn")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,15 +109,7 @@ class CompactConfig:
         maskgit.mask_schedule(0.0, self.mask_method)  # validates the name
         if self.dtype not in _DTYPES:
             raise ValueError(f"CompactConfig.dtype must be one of {_DTYPES}; got {self.dtype!r}")
-        if self.attention not in _ATTENTION:
-            raise ValueError(
-                f"CompactConfig.attention must be one of {_ATTENTION}; got {self.attention!r}"
-            )
-        if self.attention == "cudnn" and self.dtype != "bfloat16":
-            raise ValueError(
-                'CompactConfig.attention="cudnn" needs dtype="bfloat16" (cuDNN fused attention '
-                f"takes half-precision inputs); got dtype={self.dtype!r}"
-            )
+        check_attention("CompactConfig", self.attention, self.dtype)
         FSQ(self.levels)
 
     @property

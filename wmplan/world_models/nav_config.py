@@ -11,12 +11,12 @@ import dataclasses
 import numbers
 from typing import Any
 
+from wmplan.nn.layers import check_attention
 from wmplan.world_models import fsq_head, maskgit
 from wmplan.world_models.fsq_head import HEADS as HEADS
 
 PRESETS = ("tiny", "small", "paper")
 _DTYPES = ("float32", "bfloat16")
-_ATTENTION = ("xla", "cudnn")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -105,15 +105,7 @@ class NavConfig:
                 raise ValueError(f"NavConfig.{name} must be a float >= 0; got {value!r}")
         if self.dtype not in _DTYPES:
             raise ValueError(f"NavConfig.dtype must be one of {_DTYPES}; got {self.dtype!r}")
-        if self.attention not in _ATTENTION:
-            raise ValueError(
-                f"NavConfig.attention must be one of {_ATTENTION}; got {self.attention!r}"
-            )
-        if self.attention == "cudnn" and self.dtype != "bfloat16":
-            raise ValueError(
-                'NavConfig.attention="cudnn" needs dtype="bfloat16" (cuDNN fused attention '
-                f"takes half-precision inputs); got dtype={self.dtype!r}"
-            )
+        check_attention("NavConfig", self.attention, self.dtype)
 
     @property
     def num_decode_steps(self) -> int:
