@@ -173,6 +173,27 @@ def count_train(what: str, size: str, tokens: int, dtype: str, batch: int, mesh)
     }
 
 
+def _line(r: dict) -> str:
+    """One printed line of a count (`count` or `count_train`)."""
+    if "train" in r:
+        head = (
+            f"train {r['train']:8s} {r['size']:6s} {r['dtype']:9s} batch {r['batch']}: "
+            f"{r['accessed'] / 1e9:.1f} GB a step ({r['floor_ms']:.1f} ms at the bandwidth), "
+            f"{r['written'] / 1e9:.1f} GB written by {r['kernels']} kernels"
+        )
+        largest = r["largest_written"]
+    else:
+        it, hi = r["iteration"], r["history"]
+        head = (
+            f"{r['size']:6s} {r['tokens']:3d} tokens, {r['rows']:5d} rows, {r['dtype']}: "
+            f"iteration {it['accessed'] / 1e9:.3f} GB ({it['kernels']} kernels), history "
+            f"{hi['accessed'] / 1e9:.3f} GB; a plan {r['plan_accessed'] / 1e9:.1f} GB = "
+            f"{r['plan_floor_ms']:.1f} ms at the bandwidth"
+        )
+        largest = it["largest_written"]
+    return head + "; largest written " + ", ".join(f"{s} x{c}" for s, _, c in largest[:3])
+
+
 def main(argv: list[str] | None = None) -> list[dict]:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--presets", nargs="+", default=["small"])
@@ -191,35 +212,21 @@ def main(argv: list[str] | None = None) -> list[dict]:
     p.add_argument("--out", default=None, help="JSON file for the rows")
     args = p.parse_args(argv)
     mesh = gpu_mesh()
-    rows = []
-    for what in args.train or []:
-        for size in args.presets:
-            r = count_train(what, size, args.tokens[0], args.dtype, args.batch_size, mesh)
-            rows.append(r)
-            print(
-                f"train {what:8s} {size:6s} {r['dtype']:9s} batch {r['batch']}: "
-                f"{r['accessed'] / 1e9:.1f} GB a step ({r['floor_ms']:.1f} ms at the bandwidth), "
-                f"{r['written'] / 1e9:.1f} GB written by {r['kernels']} kernels; largest "
-                + ", ".join(f"{s} x{c}" for s, _, c in r["largest_written"][:3]),
-                flush=True,
-            )
     if args.train:
-        args.presets = []  # the training counts only
-    print(f"{'size':6s} {'tok':>4s} {'rows':>6s} {'iter GB':>8s} {'hist GB':>8s} "
-          f"{'kernels':>7s} {'plan GB':>8s} {'floor ms':>9s}  largest written")  # fmt: skip
-    for size in args.presets:
-        for tokens in args.tokens:
-            for n in args.rows:
-                r = count(size, tokens, n, args.dtype, args.head, mesh)
-                rows.append(r)
-                it, hi = r["iteration"], r["history"]
-                print(
-                    f"{size:6s} {tokens:4d} {n:6d} {it['accessed'] / 1e9:8.3f} "
-                    f"{hi['accessed'] / 1e9:8.3f} {it['kernels']:7d} "
-                    f"{r['plan_accessed'] / 1e9:8.1f} {r['plan_floor_ms']:9.1f}  "
-                    + ", ".join(f"{s} x{c}" for s, _, c in it["largest_written"][:3]),
-                    flush=True,
-                )
+        rows = [
+            count_train(what, size, args.tokens[0], args.dtype, args.batch_size, mesh)
+            for what in args.train
+            for size in args.presets
+        ]
+    else:
+        rows = [
+            count(size, tokens, n, args.dtype, args.head, mesh)
+            for size in args.presets
+            for tokens in args.tokens
+            for n in args.rows
+        ]
+    for r in rows:
+        print(_line(r), flush=True)
     if args.out:
         path = pathlib.Path(args.out)
         path.parent.mkdir(parents=True, exist_ok=True)
