@@ -4,7 +4,8 @@ XLA compiles for a GPU it is only told about (a `target_config` with the device'
 JAX's `jax.experimental.topologies`), so the optimised program -- the GPU's own fusion,
 layouts and copies -- can be read on a machine with no GPU. This compiles the two loop-free
 pieces of a rollout (`wmplan.bench.xla._nav_pieces`: one unmasking iteration from the
-history cache, one history K/V) at the plan's rows and counts, from the HLO text, the
+history cache, and a frame's work before its iterations: the history K/V and the adaLN
+conditioning) at the plan's rows and counts, from the HLO text, the
 bytes every top-level kernel reads and writes (`hlo_accessed_bytes`; the deviceless compile
 has no cost analysis) and what it writes (`hlo_written_bytes`). A plan of H frames with S
 unmasking steps moves about H x (S x iteration + history); at the target's memory bandwidth
@@ -93,8 +94,9 @@ def on_mesh(tree, mesh):
 
 
 def count(size: str, tokens: int, rows: int, dtype: str, head: str, mesh) -> dict:
-    """Bytes of one iteration and one history K/V of the nav world model, compiled for the
-    mesh's GPU at `rows`, and the per-plan total H x (S x iteration + history)."""
+    """Bytes of one iteration and of one frame's history K/V and conditioning ("history")
+    of the nav world model, compiled for the mesh's GPU at `rows`, and the per-plan total
+    H x (S x iteration + history)."""
     import jax
 
     from wmplan.bench import xla

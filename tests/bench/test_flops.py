@@ -40,8 +40,6 @@ def test_one_layer_by_hand():
     )
     parts = flops.nav_iteration(wm.config, batch=1)
     assert parts == {
-        "cond": 2 * (3 * 8 + 8 * 8) + 2 * (256 * 8 + 8 * 8),  # 4400: action + time MLPs
-        "modulation": 2 * 8 * 72 + 2 * 8 * 16,  # 1408: 9 chunks in the block, 2 final
         "self_proj": 4 * 2 * 4 * 8 * 8,  # 2048: Q, K, V, out over 4 tokens
         "self_attn": 2 * (2 * 4 * 4 * 8),  # 512: scores 4x4 per channel, then values
         "cross_proj": 2 * 2 * 4 * 8 * 8,  # 1024: query + out
@@ -49,12 +47,17 @@ def test_one_layer_by_hand():
         "mlp": 2 * 2 * 4 * 8 * 16,  # 2048
         "head": 2 * 4 * 8 * 4,  # 256
     }
-    assert sum(parts.values()) == 12_720
+    assert sum(parts.values()) == 6_912
+    assert flops.nav_condition(wm.config, batch=1) == {  # once a frame, not an iteration
+        "cond": 2 * (3 * 8 + 8 * 8) + 2 * (256 * 8 + 8 * 8),  # 4400: action + time MLPs
+        "modulation": 2 * 8 * 72 + 2 * 8 * 16,  # 1408: 9 chunks in the block, 2 final
+    }
     assert flops.nav_history(wm.config, batch=1) == 2 * 8 * 8 * 16  # K and V of 8 tokens
-    assert flops.nav_rollout(wm.config, 1, horizon=3, steps=2)["total"] == 3 * (2048 + 2 * 12_720)
+    assert flops.nav_frame(wm.config, batch=1) == 2048 + 5808
+    assert flops.nav_rollout(wm.config, 1, horizon=3, steps=2)["total"] == 3 * (7856 + 2 * 6912)
     check = xla.check_nav(wm, _abstract(wm.init, _KEY), batch=1)
-    assert check["iteration"]["lowered_dots"] == 12_720
-    assert check["history"]["lowered_dots"] == 2048
+    assert check["iteration"]["lowered_dots"] == 6_912
+    assert check["history"]["lowered_dots"] == 7856
 
 
 @pytest.mark.parametrize(
@@ -134,11 +137,12 @@ def test_hlo_written_bytes():
         ]
     )
     got = xla.hlo_written_bytes(text, top=2)
-    assert got["total"] == 16 + 32 + 16 and got["instructions"] == 3
+    # the custom call's trailing s8[16] is its workspace (scratch), not an output it writes
+    assert got["total"] == 16 + 32 and got["instructions"] == 2
     assert got["by_shape"] == [["bf16[2,8]", 32, 1], ["f32[4]", 16, 1]]
     # operands + outputs: the fusion reads a (16) and writes f (16); the custom call reads f
-    # (16) and writes 48; the fused insides and the root tuple count nothing
-    assert xla.hlo_accessed_bytes(text) == (16 + 16) + (16 + 48)
+    # (16) and writes 32; the fused insides and the root tuple count nothing
+    assert xla.hlo_accessed_bytes(text) == (16 + 16) + (16 + 32)
     # on a real compile it is XLA's own count wherever that one is exact (no gathers, slices)
     assert xla.hlo_accessed_bytes(c.as_text()) == xla.bytes_accessed(c)
 

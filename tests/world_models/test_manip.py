@@ -12,6 +12,7 @@ import optax
 import pytest
 
 from tests.world_models._manip_data import random_inputs, shift_batch
+from wmplan.nn.layers import cast_dense_weights
 from wmplan.world_models import manip
 
 _B, _TAU, _H, _N, _V, _A = 2, 2, 4, 4, 16, 2
@@ -154,6 +155,10 @@ def test_bfloat16_logits_are_finite(params, inputs):
     assert bool(jnp.all(jnp.isfinite(out)))
     # bf16 keeps ~3 significant digits: measured max |diff| 0.023 on logits of magnitude <= 1.9.
     np.testing.assert_allclose(out, _logits(params, *inputs), atol=0.1)
+    # predict's weights, cast to bfloat16 once before the decoding loop: the very same logits
+    cast = cast_dense_weights(params, "bfloat16")
+    assert cast["head"]["kernel"].dtype == jnp.bfloat16
+    np.testing.assert_array_equal(jax.jit(wm.logits)(cast, *inputs), out)
 
 
 # -- inference -----------------------------------------------------------------------------------

@@ -223,6 +223,40 @@ def test_heads_major_cross_attention_matches_jax(dtype, tol):
     )
 
 
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_condition_once_a_frame_and_inference_params_are_exact(dtype):
+    """An unmasking iteration from a precomputed `condition` and `inference_params` (the
+    rollout's way: both computed once, outside the unmasking loop) gives the very logits of
+    `logits_from_cache` with the stored float32 weights; only dense and embedding weights
+    change dtype (norm scales and position tables stay float32)."""
+    wm = nav.NavWorldModel(dataclasses.replace(_CONFIGS["factorized"], dtype=dtype))
+    params = jax.tree.map(jnp.float32, _perturb(_jit(wm.init)(jax.random.key(0)), 2))
+    history, action, tokens, _ = _inputs(4)
+    ref = _jit(lambda p: wm.logits_from_cache(p, wm.history_cache(p, history), action, tokens))
+    cast = wm.inference_params(params)
+
+    @_jit
+    def split(p):
+        return wm.logits_conditioned(
+            p, wm.history_cache(p, history), wm.condition(p, action), tokens
+        )
+
+    np.testing.assert_array_equal(np.asarray(split(cast)), np.asarray(ref(params)))
+    want = jnp.dtype(dtype)
+    assert cast["token_embed"]["embedding"].dtype == want
+    assert cast["blocks_0"]["mlp"]["fc1"]["kernel"].dtype == want
+    assert cast["blocks_0"]["mlp"]["fc1"]["bias"].dtype == want
+    assert cast["blocks_0"]["history_norm"]["scale"].dtype == jnp.float32
+    assert cast["token_pos"].dtype == jnp.float32
+    with pytest.raises(ValueError, match="cond has 6 rows, not a multiple"):
+        wm.logits_conditioned(
+            cast,
+            wm.history_cache(cast, history[:1].repeat(4, 0)),
+            wm.condition(cast, action),
+            tokens,
+        )
+
+
 def test_history_action_and_time_change_logits(full):
     _, _, perturbed, forward, _ = full
     history, action, tokens, history_mask = _inputs(4)

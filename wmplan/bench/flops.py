@@ -70,19 +70,15 @@ def _conv(size: int, k: int, c_in: int, c_out: int, stride: int = 1) -> float:
 
 
 def nav_iteration(cfg: Any, batch: int = 1) -> dict[str, float]:
-    """FLOPs of one unmasking iteration (`future_logits`) at `batch` rows, by part.
+    """FLOPs of one unmasking iteration (`conditioned_logits`) at `batch` rows, by part.
 
-    `cfg` is a `NavConfig`; the history K/V are not included (`nav_history`).
+    `cfg` is a `NavConfig`; the history K/V (`nav_history`) and the adaLN conditioning
+    (`nav_condition`), computed once a frame, are not included.
     """
     n, c, f, depth = cfg.num_tokens, cfg.dim, cfg.mlp_dim, cfg.depth
     s = cfg.context * n
     v_out = cfg.vocab_size if cfg.head == "full" else int(sum(cfg.levels))
     parts = {
-        "cond": _dense(1, cfg.action_dim, c)
-        + _dense(1, c, c)
-        + _dense(1, TIME_FEATURES, c)
-        + _dense(1, c, c),
-        "modulation": depth * _dense(1, c, 9 * c) + _dense(1, c, 2 * c),
         "self_proj": depth * 4 * _dense(n, c, c),
         "self_attn": depth * _attention(n, n, c),
         "cross_proj": depth * 2 * _dense(n, c, c),
@@ -93,17 +89,38 @@ def nav_iteration(cfg: Any, batch: int = 1) -> dict[str, float]:
     return {k: batch * v for k, v in parts.items()}
 
 
+def nav_condition(cfg: Any, batch: int = 1) -> dict[str, float]:
+    """FLOPs of a frame's adaLN conditioning (`condition`: the action and time MLPs, every
+    block's and the final modulation) at `batch` rows, by part; once a frame."""
+    c = cfg.dim
+    parts = {
+        "cond": _dense(1, cfg.action_dim, c)
+        + _dense(1, c, c)
+        + _dense(1, TIME_FEATURES, c)
+        + _dense(1, c, c),
+        "modulation": cfg.depth * _dense(1, c, 9 * c) + _dense(1, c, 2 * c),
+    }
+    return {k: batch * v for k, v in parts.items()}
+
+
 def nav_history(cfg: Any, batch: int = 1) -> float:
     """FLOPs of the history keys/values (`history_cache`) of `batch` windows."""
     s = cfg.context * cfg.num_tokens
     return batch * cfg.depth * _dense(s, cfg.dim, 2 * cfg.dim)
 
 
+def nav_frame(cfg: Any, batch: int = 1) -> float:
+    """FLOPs of a frame's work before its unmasking iterations: the history K/V and the
+    conditioning of `batch` rows (`xla.check_nav`'s "history" piece)."""
+    return nav_history(cfg, batch) + sum(nav_condition(cfg, batch).values())
+
+
 def nav_rollout(cfg: Any, batch: int, horizon: int, steps: int | None = None) -> dict[str, float]:
     """FLOPs of `rollout` of `batch` rows over `horizon` frames with `steps` unmasking
-    iterations a frame (None: the config's default): {"history", "iterations", "total"}."""
+    iterations a frame (None: the config's default): {"history", "iterations", "total"};
+    "history" is the per-frame work (`nav_frame`: the history K/V and the conditioning)."""
     steps = cfg.num_decode_steps if steps is None else steps
-    history = horizon * nav_history(cfg, batch)
+    history = horizon * nav_frame(cfg, batch)
     iterations = horizon * steps * sum(nav_iteration(cfg, batch).values())
     return {"history": history, "iterations": iterations, "total": history + iterations}
 
@@ -222,7 +239,7 @@ class PlanFlops:
     """FLOPs of one `Agent.act` by part (see the module docstring); `total` sums them."""
 
     encode: float  # the observation, batch 1
-    history: float  # world-model history K/V, all rows, frames and CEM iterations
+    history: float  # world-model per-frame work: history K/V + conditioning, all rows etc.
     iterations: float  # world-model unmasking iterations, all rows, frames, CEM iterations
     decode: float  # pixel cost: the final frames of all rows (0 for the latent cost)
 

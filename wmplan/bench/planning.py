@@ -21,12 +21,12 @@ count of the loop-free pieces (lowered HLO at the plan's batch and at batch 1, c
 batch 1) as a check, the matmul ceiling measured in the same run (`wmplan.bench.ceiling`),
 the floor = FLOPs / ceiling of the compute dtype and the measured time over it; unless
 `--no-xla-compiled`, the bytes the rollouts move (`bytes`, XLA's bytes accessed of one
-unmasking iteration and one history K/V compiled at the plan's rows, times their trip
-counts) against the memory bandwidth measured in the same run (`memory_floor`); the compiled
-act's `memory_analysis()` (temp + argument + output - alias bytes) and, on GPU, the device's
-`peak_bytes_in_use` after the act (a process high-water mark: it is recorded as this plan's
-only when this plan raised it). A configuration that fails (e.g. out of device memory) is
-recorded with its error and the sweep goes on.
+unmasking iteration and one frame's history K/V and conditioning compiled at the plan's
+rows, times their trip counts) against the memory bandwidth measured in the same run
+(`memory_floor`); the compiled act's `memory_analysis()` (temp + argument + output - alias
+bytes) and, on GPU, the device's `peak_bytes_in_use` after the act (a process high-water
+mark: it is recorded as this plan's only when this plan raised it). A configuration that
+fails (e.g. out of device memory) is recorded with its error and the sweep goes on.
 
     wmplan bench planning --preset paper --out runs/bench/planning_paper
     python -m benchmarks.planning --presets small --tokens 8 16 --out bench.json
@@ -205,8 +205,9 @@ def xla_checks(m: Models, spec: PlanSpec, st: Settings, shared: dict) -> dict:
 
 def rollout_bytes(m: Models, spec: PlanSpec) -> dict[str, Any]:
     """XLA's bytes of the plan's rollouts (`xla.nav_bytes` at the plan's rows): one
-    iteration, one history K/V, and per plan `rollout` = I x H x (S x iteration + history)
-    with S the world model's unmasking steps (encode, decode and the cost are not in it)."""
+    iteration, one frame's history K/V and conditioning ("history"), and per plan
+    `rollout` = I x H x (S x iteration + history) with S the world model's unmasking steps
+    (encode, decode and the cost are not in it)."""
     b = xla.nav_bytes(m.wm, jax.eval_shape(lambda: m.wm_params), spec.rows)
     steps = m.wm.config.num_decode_steps
     total = None

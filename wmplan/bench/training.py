@@ -86,7 +86,7 @@ def _loss_and_batch(what: str, tok, wm, batch: int, rng: np.random.Generator):
         "action": jnp.asarray(rng.uniform(-0.3, 0.3, (batch, cfg.action_dim)), jnp.float32),
         "next": jnp.asarray(rng.integers(0, wm.vocab_size, (batch, n)), jnp.int32),
     }
-    fwd = flops_lib.nav_history(cfg, batch) + sum(flops_lib.nav_iteration(cfg, batch).values())
+    fwd = flops_lib.nav_frame(cfg, batch) + sum(flops_lib.nav_iteration(cfg, batch).values())
     return wm.init, wm.loss, None, data, 3 * fwd
 
 

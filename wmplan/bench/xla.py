@@ -4,11 +4,11 @@
 optimisation; device-independent, cheap: nothing compiles, and abstract arguments cost no
 memory), its matrix products alone (`hlo_dot_flops`, read from the HLO text) and, if asked,
 the `compiled` one. XLA counts a `while` body once whatever its trip count, so only
-loop-free pieces compare: one unmasking iteration from the history cache and the history
-K/V (`check_nav`), a tokenizer's encoder and one decoding pass (`check_tokenizer`). On GPU
-the compiled count undercounts large batches (the matrix products that became cuBLAS custom
-calls are not counted; benchmarks/RESULTS.md), so the suite records every count and trusts
-the analytic one.
+loop-free pieces compare: one unmasking iteration from the history cache and a frame's
+work before it, the history K/V and the conditioning (`check_nav`), a tokenizer's encoder
+and one decoding pass (`check_tokenizer`). On GPU the compiled count undercounts large
+batches (the matrix products that became cuBLAS custom calls are not counted;
+benchmarks/RESULTS.md), so the suite records every count and trusts the analytic one.
 
 Bytes, for programs that memory rather than matmuls bound: `bytes_accessed(compiled)` is
 XLA's "bytes accessed" (every top-level instruction's operands and output, after fusion), and
@@ -30,7 +30,7 @@ import jax.numpy as jnp
 from wmplan.bench.flops import (
     compact_decoder_pass,
     encode,
-    nav_history,
+    nav_frame,
     nav_iteration,
     target_decode,
 )
@@ -90,7 +90,9 @@ _NOT_WRITTEN = ("parameter", "constant", "get-tuple-element", "bitcast", "tuple"
 
 def _result_shapes(rhs: str) -> tuple[list[tuple[str, str]], str]:
     """([(dtype, dims), ...], op) of an instruction's right-hand side: one array shape, or a
-    tuple of them `(f32[2]{0}, s8[4]{0}) custom-call(...)`."""
+    tuple of them `(f32[2]{0}, s8[4]{0}) custom-call(...)`. A custom call's trailing 1-D
+    s8 / u8 element is its scratch workspace (cuBLAS, cuDNN: allocated, not written out,
+    32 MiB a cuBLAS GEMM on an H100) and is left out."""
     if rhs.startswith("("):
         depth, end = 0, len(rhs)
         for pos, ch in enumerate(rhs):
@@ -103,7 +105,9 @@ def _result_shapes(rhs: str) -> tuple[list[tuple[str, str]], str]:
         head, _, rest = rhs.partition(" ")
         shapes = head
     op = re.match(r"\s*([\w-]+)", rest)
-    return _ARRAY.findall(shapes), op.group(1) if op else ""
+    arrays, op = _ARRAY.findall(shapes), op.group(1) if op else ""
+    scratch = len(arrays) > 1 and arrays[-1][0] in ("s8", "u8") and "," not in arrays[-1][1]
+    return (arrays[:-1] if op == "custom-call" and scratch else arrays), op
 
 
 def _inner_computations(hlo_text: str) -> set[str]:
@@ -121,10 +125,11 @@ def hlo_written_bytes(hlo_text: str, *, top: int = 8) -> dict[str, Any]:
     """{"total", "instructions", "by_shape": [[shape, bytes, count], ...]} of the outputs of
     the top-level instructions of compiled HLO text (not inside fusions or the scalar
     computations of reductions, `_inner_computations`; parameters, constants, tuples and
-    bitcasts write nothing), the `top` largest shapes."""
+    bitcasts write nothing), the `top` largest shapes. "instructions" counts the writing
+    instructions (kernels, loops), "count" the arrays (a multi-output fusion writes several)."""
     inner = _inner_computations(hlo_text)
     by_shape: dict[str, list[int]] = {}
-    computation = ""
+    computation, kernels = "", 0
     for line in hlo_text.splitlines():
         header = _COMPUTATION.match(line)
         if header and not line[:1].isspace():
@@ -138,6 +143,7 @@ def hlo_written_bytes(hlo_text: str, *, top: int = 8) -> dict[str, Any]:
         shapes, op = _result_shapes(m.group(1))
         if op in _NOT_WRITTEN:
             continue
+        kernels += 1
         for dtype, dims in shapes:
             key = f"{dtype}[{dims}]"
             entry = by_shape.setdefault(key, [0, 0])
@@ -146,7 +152,7 @@ def hlo_written_bytes(hlo_text: str, *, top: int = 8) -> dict[str, Any]:
     ranked = sorted(by_shape.items(), key=lambda kv: -kv[1][0])
     return {
         "total": sum(b for b, _ in by_shape.values()),
-        "instructions": sum(n for _, n in by_shape.values()),
+        "instructions": kernels,
         "by_shape": [[k, b, n] for k, (b, n) in ranked[:top]],
     }
 
@@ -219,13 +225,14 @@ def _or_none(count: Callable[[], float]) -> float | None:
 
 
 def nav_iteration_fn(wm: Any):
-    """`(params, cache, action, tokens) -> logits`: one loop-free unmasking iteration."""
-    return lambda p, cache, a, t: wm.logits_from_cache(p, cache, a, t)
+    """`(params, cache, cond, tokens) -> logits`: one loop-free unmasking iteration."""
+    return lambda p, cache, cond, t: wm.logits_conditioned(p, cache, cond, t)
 
 
 def history_fn(wm: Any):
-    """`(params, history) -> HistoryCache`: the history K/V, loop-free."""
-    return lambda p, h: wm.history_cache(p, h)
+    """`(params, history, action) -> (HistoryCache, FrameCondition)`: a frame's work before
+    its unmasking iterations (the history K/V and the conditioning), loop-free."""
+    return lambda p, h, a: (wm.history_cache(p, h), wm.condition(p, a))
 
 
 def _abstract(shape, dtype) -> jax.ShapeDtypeStruct:
@@ -233,7 +240,8 @@ def _abstract(shape, dtype) -> jax.ShapeDtypeStruct:
 
 
 def check_nav(wm: Any, params: Any, batch: int = 1, *, compiled: bool = False) -> dict:
-    """Analytic vs XLA FLOPs of one unmasking iteration and of the history K/V at `batch`.
+    """Analytic vs XLA FLOPs of one unmasking iteration and of a frame's work before it (the
+    history K/V and the conditioning, "history") at `batch`.
 
     `params` may be abstract (`jax.eval_shape(wm.init, key)`): only shapes are needed, so
     large batches cost no memory unless `compiled`.
@@ -247,7 +255,7 @@ def check_nav(wm: Any, params: Any, batch: int = 1, *, compiled: bool = False) -
         analytic = (
             sum(nav_iteration(cfg, batch).values())
             if name == "iteration"
-            else nav_history(cfg, batch)
+            else nav_frame(cfg, batch)
         )
         x = xla_flops(fn, *args, compiled=compiled)
         ratio = x["lowered"] / analytic if x["lowered"] else None
@@ -257,21 +265,25 @@ def check_nav(wm: Any, params: Any, batch: int = 1, *, compiled: bool = False) -
 
 def _nav_pieces(wm: Any, params: Any, batch: int) -> list[tuple[str, Callable, tuple]]:
     """[(name, fn, abstract args)] of the two loop-free pieces of a nav rollout at `batch`:
-    one unmasking iteration from the history cache, and the history K/V."""
+    one unmasking iteration from the history cache and the frame's conditioning, and that
+    frame's work before it ("history": the history K/V and the conditioning). `params` are
+    taken as the rollout uses them (`inference_params`: weights in the compute dtype)."""
     cfg = wm.config
     tau, n = cfg.context, cfg.num_tokens
+    params = jax.eval_shape(wm.inference_params, params)
     history = _abstract((batch, tau, n), jnp.int32)
     tokens = _abstract((batch, n), jnp.int32)
     action = _abstract((batch, cfg.action_dim), jnp.float32)
-    cache = jax.eval_shape(history_fn(wm), params, history)
+    cache, cond = jax.eval_shape(history_fn(wm), params, history, action)
     return [
-        ("iteration", nav_iteration_fn(wm), (params, cache, action, tokens)),
-        ("history", history_fn(wm), (params, history)),
+        ("iteration", nav_iteration_fn(wm), (params, cache, cond, tokens)),
+        ("history", history_fn(wm), (params, history, action)),
     ]
 
 
 def nav_bytes(wm: Any, params: Any, batch: int, *, top: int = 8) -> dict[str, Any]:
-    """XLA's bytes accessed of one unmasking iteration and of the history K/V at `batch`
+    """XLA's bytes accessed of one unmasking iteration and of a frame's history K/V and
+    conditioning at `batch`
     (each compiled alone from abstract arguments: nothing is allocated), and the largest
     tensors the iteration's kernels write: {"iteration", "history", "iteration_written"}.
 

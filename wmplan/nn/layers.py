@@ -208,6 +208,32 @@ class CrossAttentionBlock(nn.Module):
         return x + Mlp(self.mlp_dim, dtype=self.dtype, name="mlp")(h)
 
 
+def cast_dense_weights(params: Any, dtype: Any) -> Any:
+    """`params` with every dense layer's and embedding's weights (`kernel`, its `bias`,
+    `embedding`) in `dtype`; norms' scales and biases and free parameters keep theirs.
+
+    Flax's Dense, DenseGeneral and Embed cast those weights to their compute `dtype` on
+    every call, so a model applied to the result computes the same values; cast once before
+    a decoding loop, a bfloat16 model stops converting its float32 weights in every
+    iteration. LayerNorm's scale multiplies in float32, so it is left as it is (casting it
+    would round it). A no-op for float32.
+    """
+    dtype = jnp.dtype(dtype)
+    if dtype == jnp.float32:
+        return params
+
+    def cast(tree):
+        if not isinstance(tree, dict):
+            return tree
+        dense = "kernel" in tree or "embedding" in tree
+        return {
+            k: v.astype(dtype) if dense and k in ("kernel", "bias", "embedding") else cast(v)
+            for k, v in tree.items()
+        }
+
+    return cast(params)
+
+
 # -- adaLN conditioning (DiT) ---------------------------------------------------------------
 
 

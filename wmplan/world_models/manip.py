@@ -52,6 +52,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from wmplan.nn.layers import cast_dense_weights
 from wmplan.world_models import maskgit
 from wmplan.world_models.fsq_head import OutputHead
 
@@ -364,6 +365,7 @@ class ManipWorldModel:
         temperature = self.config.temperature if temperature is None else temperature
         context = self._context(context_name, context)
         actions = self._actions("actions", actions, context.shape[0], None)
+        params = cast_dense_weights(params, self.config.dtype)  # once, not every iteration
         b, h, a = actions.shape
         w, tau = self.horizon, self.context
         if h <= w:

@@ -49,6 +49,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from wmplan.nn.layers import cast_dense_weights
 from wmplan.world_models import maskgit
 from wmplan.world_models.fsq_head import OutputHead
 
@@ -61,7 +62,7 @@ from wmplan.world_models.nav_config import NavConfig
 from wmplan.world_models.nav_config import preset as preset
 from wmplan.world_models.nav_net import _TIME_FEATURES as _TIME_FEATURES
 from wmplan.world_models.nav_net import CDiTBlock as CDiTBlock
-from wmplan.world_models.nav_net import HistoryCache, NavCDiT
+from wmplan.world_models.nav_net import FrameCondition, HistoryCache, NavCDiT
 from wmplan.world_models.nav_net import _cross_attention as _cross_attention
 from wmplan.world_models.nav_net import _dense_init as _dense_init
 from wmplan.world_models.nav_net import _init as _init
@@ -238,18 +239,50 @@ class NavWorldModel:
         the cache's batch; rel_time f32 [] or [B] (default 1.0).
         """
         action = self._action(action, cache.batch)
-        b = action.shape[0]
+        self._tokens(tokens, action.shape[0], "tokens", allow_mask=True)
+        cond = self.condition(params, action, rel_time=rel_time)
+        return self.logits_conditioned(params, cache, cond, tokens)
+
+    def condition(
+        self,
+        params: dict[str, Any],
+        action: jax.Array,
+        *,
+        rel_time: jax.Array | float | None = None,
+    ) -> FrameCondition:
+        """The adaLN modulations of one frame's prediction: action f32 [B, A], rel_time f32
+        [] or [B] (default 1.0) -> `FrameCondition` of B rows. A frame's unmasking iterations
+        share it: it depends on neither the history nor the future tokens."""
+        action = self._action(action, 1)
+        rel_time = self._rel_time(rel_time, action.shape[0])
+        return self.net.apply({"params": params}, action, rel_time, method=NavCDiT.condition)
+
+    def logits_conditioned(
+        self,
+        params: dict[str, Any],
+        cache: HistoryCache,
+        cond: FrameCondition,
+        tokens: jax.Array,
+    ) -> jax.Array:
+        """One unmasking iteration: logits of tokens int [B, N] (mask id where unknown) from
+        a `history_cache` and a `condition` of B rows (B a multiple of the cache's batch)."""
+        b = cond.final[0].shape[0]
+        if b % cache.batch:
+            raise ValueError(
+                f"cond has {b} rows, not a multiple of the cache's batch {cache.batch}"
+            )
         tokens = self._tokens(tokens, b, "tokens", allow_mask=True)
         out = self.net.apply(
-            {"params": params},
-            tokens,
-            action,
-            self._rel_time(rel_time, b),
-            cache.k,
-            cache.v,
-            method=NavCDiT.future_logits,
+            {"params": params}, tokens, cond, cache.k, cache.v, method=NavCDiT.conditioned_logits
         )
         return self.output_head.logits(out)
+
+    def inference_params(self, params: dict[str, Any]) -> dict[str, Any]:
+        """`params` as the rollout uses them: dense and embedding weights in the compute
+        dtype, cast once per rollout rather than in every unmasking iteration (114 convert
+        kernels an iteration of the bfloat16 `paper` plan, compiled for an H100); the same
+        logits (`wmplan.nn.layers.cast_dense_weights`). A no-op in float32."""
+        return cast_dense_weights(params, self.config.dtype)
 
     def logits(
         self,
@@ -380,10 +413,11 @@ class NavWorldModel:
         temperature = cfg.temperature if temperature is None else temperature
         action = self._action(action, cache.batch)
         b = action.shape[0]
-        rel_time = self._rel_time(rel_time, b)
+        params = self.inference_params(params)
+        cond = self.condition(params, action, rel_time=rel_time)  # once a frame
 
-        def tokens_to_logits(tokens):  # the cache is closed over: computed once, outside
-            return self.logits_from_cache(params, cache, action, tokens, rel_time=rel_time)
+        def tokens_to_logits(tokens):  # cache and cond are closed over: computed outside
+            return self.logits_conditioned(params, cache, cond, tokens)
 
         return maskgit.decode(
             key,
@@ -425,6 +459,7 @@ class NavWorldModel:
         """
         history = self._history(history)
         self._rel_time(rel_time, self._action(action, history.shape[0]).shape[0])
+        params = self.inference_params(params)
         key_history, key_decode = jax.random.split(key)
         history_mask = self.inference_history_mask(key_history, history.shape[0])
         cache = self.history_cache(params, history, history_mask=history_mask)
@@ -473,6 +508,7 @@ class NavWorldModel:
         actions = jnp.asarray(actions, jnp.float32)
         b, horizon = shape[0], shape[1]
         history = jnp.repeat(history, b // history.shape[0], axis=0)  # i32 [B, tau, N]
+        params = self.inference_params(params)  # once, outside the scan
 
         def body(window, inputs):
             t, action = inputs

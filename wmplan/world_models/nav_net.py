@@ -1,6 +1,7 @@
 """The Flax network of the navigation world model: `NavCDiT` (`history_kv`, the cached
-history keys/values, and `future_logits`), its `CDiTBlock`, the cross-attention helper that
-serves B = Bh * M queries from one history cache, and the `HistoryCache` container.
+history keys/values, `condition`, the adaLN modulations of a frame, and `conditioned_logits`),
+its `CDiTBlock`, the cross-attention helper that serves B = Bh * M queries from one history
+cache, and the `HistoryCache` and `FrameCondition` containers.
 
 The architecture is described in wmplan/world_models/nav.py's docstring; `NavWorldModel`
 there wraps this network and re-exports these names.
@@ -43,6 +44,16 @@ class HistoryCache:
     def batch(self) -> int:
         """Bh, the number of history rows."""
         return self.k[0].shape[0]
+
+
+@struct.dataclass
+class FrameCondition:
+    """The adaLN modulations of one frame's prediction (`NavCDiT.condition`): per block its
+    9 shifts, scales and gates (shifts and scales [B, 1, C], gates [B, N, C]), and the final
+    layer's shift and scale [B, 1, C]."""
+
+    blocks: tuple[tuple[jax.Array, ...], ...]  # L x 9 x [B, 1 | N, C]
+    final: tuple[jax.Array, jax.Array]  # 2 x [B, 1, C]
 
 
 def _attend_heads_major(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
@@ -90,7 +101,8 @@ class CDiTBlock(nn.Module):
     """adaLN-Zero self-attention, cross-attention to the history, FFN (nav.py's docstring).
 
     `history_kv(h [Bh, S, C]) -> (k, v) [Bh, H, S, Dh]` (heads-major, `HistoryCache`);
-    `__call__(x [B, N, C], cond [B, C], k, v) -> [B, N, C]` with B a multiple of Bh.
+    `modulations(cond [B, C], N)` -> its 9 adaLN chunks (`FrameCondition.blocks`);
+    `__call__(x [B, N, C], mods, k, v) -> [B, N, C]` with B a multiple of Bh.
     """
 
     dim: int
@@ -116,8 +128,21 @@ class CDiTBlock(nn.Module):
         kv = jnp.transpose(kv, (2, 0, 3, 1, 4))  # [2, Bh, H, S, Dh], once per history
         return kv[0], kv[1]
 
-    def __call__(self, x: jax.Array, cond: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
-        s_sa, c_sa, g_sa, s_ca, c_ca, g_ca, s_ff, c_ff, g_ff = self.modulation(cond)
+    def modulations(self, cond: jax.Array, num_tokens: int) -> tuple[jax.Array, ...]:
+        """cond [B, C] -> the block's 9 adaLN chunks: shifts and scales [B, 1, C], the 3
+        gates broadcast to [B, N, C]. Stored broadcast, a gate is read by the fused
+        multiply-add after its matmul; kept [B, 1, C], it cost the GPU program one broadcast
+        kernel a gate, layer and unmasking iteration (36 of an iteration's 367 at `paper`)."""
+        mods = self.modulation(cond)
+        return tuple(
+            jnp.broadcast_to(m, (m.shape[0], num_tokens, m.shape[-1])) if i % 3 == 2 else m
+            for i, m in enumerate(mods)
+        )
+
+    def __call__(
+        self, x: jax.Array, mods: tuple[jax.Array, ...], k: jax.Array, v: jax.Array
+    ) -> jax.Array:
+        s_sa, c_sa, g_sa, s_ca, c_ca, g_ca, s_ff, c_ff, g_ff = mods
         x = x + g_sa * self.self_attn(modulate(self.norm(x), s_sa, c_sa))
         q = self.cross_query(modulate(self.norm(x), s_ca, c_ca))  # [B, N, H, Dh]
         x = x + g_ca * self.cross_out(_cross_attention(q, k, v, self.attention))
@@ -125,7 +150,8 @@ class CDiTBlock(nn.Module):
 
 
 class NavCDiT(nn.Module):
-    """The network: `history_kv` (the cache) and `future_logits`; `__call__` runs both.
+    """The network: `history_kv` (the cache), `condition` (the modulations of a frame) and
+    `conditioned_logits` (one unmasking iteration); `future_logits` and `__call__` chain them.
 
     history i32 [Bh, tau, N], tokens i32 [B, N], action f32 [B, A], rel_time f32 [B]
     -> f32 [B, N, out_dim] (ids in [0, vocab_size]; vocab_size is the mask id).
@@ -167,6 +193,33 @@ class NavCDiT(nn.Module):
         kvs = [block.history_kv(h) for block in self.blocks]
         return tuple(k for k, _ in kvs), tuple(v for _, v in kvs)
 
+    def condition(self, action: jax.Array, rel_time: jax.Array) -> FrameCondition:
+        """action f32 [B, A], rel_time f32 [B] -> every adaLN modulation of the network.
+
+        They depend on the action and the time step alone, so a frame's unmasking
+        iterations share them (`NavWorldModel.step_from_cache` computes them once a frame).
+        """
+        time = timestep_embedding(rel_time, _TIME_FEATURES).astype(self.dtype)
+        cond = self.action_embed(action.astype(self.dtype)) + self.time_embed(time)  # [B, C]
+        blocks = tuple(block.modulations(cond, self.num_tokens) for block in self.blocks)
+        return FrameCondition(blocks=blocks, final=self.final_modulation(cond))
+
+    def conditioned_logits(
+        self,
+        tokens: jax.Array,
+        cond: FrameCondition,
+        k: tuple[jax.Array, ...],
+        v: tuple[jax.Array, ...],
+    ) -> jax.Array:
+        """tokens i32 [B, N], a `condition` of B rows, k/v L x [Bh, H, S, Dh] -> logits."""
+        pos = self.token_pos + self.frame_pos[self.context]  # f32 [N, C]
+        x = self.token_embed(tokens) + pos.astype(self.dtype)  # [B, N, C]
+        for i, block in enumerate(self.blocks):
+            x = block(x, cond.blocks[i], k[i], v[i])
+        shift, scale = cond.final
+        x = modulate(self.final_norm(x), shift, scale)
+        return self.head(x).astype(jnp.float32)
+
     def future_logits(
         self,
         tokens: jax.Array,
@@ -176,15 +229,7 @@ class NavCDiT(nn.Module):
         v: tuple[jax.Array, ...],
     ) -> jax.Array:
         """tokens i32 [B, N], action f32 [B, A], rel_time f32 [B], k/v L x [Bh, H, S, Dh]."""
-        pos = self.token_pos + self.frame_pos[self.context]  # f32 [N, C]
-        x = self.token_embed(tokens) + pos.astype(self.dtype)  # [B, N, C]
-        time = timestep_embedding(rel_time, _TIME_FEATURES).astype(self.dtype)
-        cond = self.action_embed(action.astype(self.dtype)) + self.time_embed(time)  # [B, C]
-        for i, block in enumerate(self.blocks):
-            x = block(x, cond, k[i], v[i])
-        shift, scale = self.final_modulation(cond)
-        x = modulate(self.final_norm(x), shift, scale)
-        return self.head(x).astype(jnp.float32)
+        return self.conditioned_logits(tokens, self.condition(action, rel_time), k, v)
 
     def __call__(self, history, tokens, action, rel_time):
         return self.future_logits(tokens, action, rel_time, *self.history_kv(history))
