@@ -5,6 +5,7 @@ tiny model learns a shift dynamics, and bad inputs raise ValueError naming the a
 
 import dataclasses
 
+import flax
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -158,6 +159,8 @@ def test_bfloat16_logits_are_finite(params, inputs):
     # predict's weights, cast to bfloat16 once before the decoding loop: the very same logits
     cast = cast_dense_weights(params, "bfloat16")
     assert cast["head"]["kernel"].dtype == jnp.bfloat16
+    frozen = cast_dense_weights(flax.core.FrozenDict(params), "bfloat16")  # any Mapping
+    assert frozen["head"]["kernel"].dtype == jnp.bfloat16
     np.testing.assert_array_equal(jax.jit(wm.logits)(cast, *inputs), out)
 
 

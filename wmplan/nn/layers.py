@@ -29,6 +29,7 @@ Shapes: B batch, T query length, S key length, C model width, H heads.
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from typing import Any
 
 import flax.linen as nn
@@ -223,7 +224,7 @@ def cast_dense_weights(params: Any, dtype: Any) -> Any:
         return params
 
     def cast(tree):
-        if not isinstance(tree, dict):
+        if not isinstance(tree, Mapping):
             return tree
         dense = "kernel" in tree or "embedding" in tree
         return {
