@@ -128,6 +128,7 @@ def _programs(init_fn, loss_fn, optim, data) -> dict:
         out[variant] = {"state": state, "compiled": compiled, "put": put, "times": []}
         out[variant]["abstract"] = abstract
         out[variant]["compile_s"] = time.perf_counter() - t0
+        print(f"  compiled {variant} in {out[variant]['compile_s']:.1f} s", flush=True)
         out[variant]["in_batch"] = batch_shardings(data, mesh) if sharded else None
 
     # DP without in_shardings (taken from the placed state and a `shard_batch` batch).
@@ -145,6 +146,8 @@ def _programs(init_fn, loss_fn, optim, data) -> dict:
         "compile_s": time.perf_counter() - t0,
         "in_batch": out["dp"]["in_batch"],
     }
+    arg_form = out["dp_arg_shardings"]
+    print(f"  compiled dp_arg_shardings in {arg_form['compile_s']:.1f} s", flush=True)
     return out
 
 
@@ -196,6 +199,8 @@ def bench(
         jax.block_until_ready((r["state"], metrics))
         return t1 - t0, time.perf_counter() - t0
 
+    t_start = time.perf_counter()
+    print(f"  timing: {warmup} warm-up and {repeats} timed updates of each variant", flush=True)
     for _ in range(warmup):
         for r in runs.values():
             update(r)
@@ -214,6 +219,9 @@ def bench(
         jax.block_until_ready((r["state"], metrics))
         return (time.perf_counter() - t0) / stream * 1e3
 
+    if stream:
+        print(f"  streaming {stream} updates of each variant ({time.perf_counter() - t_start:.1f} "
+              "s of timing so far)", flush=True)  # fmt: skip
     for r in runs.values():
         r["stream_ms"] = streamed_ms(r) if stream else None
     out = {
