@@ -320,8 +320,8 @@ def _cmd_eval_world_model(args) -> int:
 
 def _cmd_eval_idm(args) -> int:
     import json
-    import os
 
+    from wmplan.bench import timing
     from wmplan.train.idm import evaluate_idm
 
     rows = []
@@ -342,13 +342,10 @@ def _cmd_eval_idm(args) -> int:
             f"{str(run)[-40:]:40s} {row['num_tokens']:6d} {row['pairs']:6d} "
             f"{row['l1']:8.4f} {row['r2']:7.3f}"
         )
-    out = pathlib.Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    path = pathlib.Path(args.out) / "idm_eval.json"
     report = {"data": str(args.data), "steps": args.steps, "seed": args.seed, "results": rows}
-    tmp = out / "idm_eval.json.tmp"
-    tmp.write_text(json.dumps(report, indent=1))
-    os.replace(tmp, out / "idm_eval.json")  # never a half-written file
-    print("wrote", out / "idm_eval.json")
+    timing.write_json(report, path)  # atomic: never a half-written file
+    print("wrote", path)
     return 0
 
 

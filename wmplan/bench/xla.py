@@ -83,7 +83,7 @@ def hlo_dot_flops(hlo_text: str) -> float:
 _DTYPE_BYTES = {"pred": 1, "s8": 1, "u8": 1, "bf16": 2, "f16": 2, "s16": 2, "u16": 2}
 _DTYPE_BYTES |= {"f32": 4, "s32": 4, "u32": 4, "f64": 8, "s64": 8, "u64": 8, "c64": 8}
 _COMPUTATION = re.compile(r"^(?:ENTRY\s+)?%?([\w.\-]+)\s.*\{\s*$")
-_ASSIGN = re.compile(r"^\s*(?:ROOT\s+)?%?[\w.\-]+\s*=\s*(.*)$")
+_ASSIGN = re.compile(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*(.*)$")
 _ARRAY = re.compile(r"(\w+)\[([\d,]*)\]")
 _NOT_WRITTEN = ("parameter", "constant", "get-tuple-element", "bitcast", "tuple")
 
@@ -121,33 +121,38 @@ def _inner_computations(hlo_text: str) -> set[str]:
     return inner
 
 
-def hlo_written_bytes(hlo_text: str, *, top: int = 8) -> dict[str, Any]:
-    """{"total", "instructions", "by_shape": [[shape, bytes, count], ...]} of the outputs of
-    the top-level instructions of compiled HLO text (not inside fusions or the scalar
-    computations of reductions, `_inner_computations`; parameters, constants, tuples and
-    bitcasts write nothing), the `top` largest shapes. "instructions" counts the writing
-    instructions (kernels, loops), "count" the arrays (a multi-output fusion writes several)."""
+def _top_level(hlo_text: str):
+    """(name, rhs, shapes, op, top) of every instruction of compiled HLO text, in order; `top`
+    is False inside fusion bodies and the scalar computations of reductions
+    (`_inner_computations`), whose instructions run inside one kernel."""
     inner = _inner_computations(hlo_text)
-    by_shape: dict[str, list[int]] = {}
-    computation, kernels = "", 0
+    computation = ""
     for line in hlo_text.splitlines():
         header = _COMPUTATION.match(line)
         if header and not line[:1].isspace():
             computation = header.group(1)
             continue
-        if computation in inner:
-            continue
         m = _ASSIGN.match(line)
-        if not m:
-            continue
-        shapes, op = _result_shapes(m.group(1))
-        if op in _NOT_WRITTEN:
+        if m:
+            name, rhs = m.groups()
+            yield name, rhs, *_result_shapes(rhs), computation not in inner
+
+
+def hlo_written_bytes(hlo_text: str, *, top: int = 8) -> dict[str, Any]:
+    """{"total", "instructions", "by_shape": [[shape, bytes, count], ...]} of the outputs of
+    the top-level instructions of compiled HLO text (not inside fusions or the scalar
+    computations of reductions, `_top_level`; parameters, constants, tuples and bitcasts
+    write nothing), the `top` largest shapes. "instructions" counts the writing
+    instructions (kernels, loops), "count" the arrays (a multi-output fusion writes several)."""
+    by_shape: dict[str, list[int]] = {}
+    kernels = 0
+    for _, _, shapes, op, is_top in _top_level(hlo_text):
+        if not is_top or op in _NOT_WRITTEN:
             continue
         kernels += 1
         for dtype, dims in shapes:
-            key = f"{dtype}[{dims}]"
-            entry = by_shape.setdefault(key, [0, 0])
-            entry[0] += math.prod(_dims(dims)) * _DTYPE_BYTES.get(dtype, 4)
+            entry = by_shape.setdefault(f"{dtype}[{dims}]", [0, 0])
+            entry[0] += _nbytes(dtype, dims)
             entry[1] += 1
     ranked = sorted(by_shape.items(), key=lambda kv: -kv[1][0])
     return {
@@ -160,30 +165,22 @@ def hlo_written_bytes(hlo_text: str, *, top: int = 8) -> dict[str, Any]:
 _CONTROL = ("while", "call", "conditional")  # their bodies' instructions are counted instead
 
 
+def _nbytes(dtype: str, dims: str) -> int:
+    return math.prod(_dims(dims)) * _DTYPE_BYTES.get(dtype, 4)
+
+
 def hlo_accessed_bytes(hlo_text: str) -> int:
     """Operand + output bytes of every top-level instruction of compiled HLO text (the scope
     of `hlo_written_bytes`; control flow counted through its bodies): XLA's "bytes accessed"
     rebuilt from the text, for backends whose cost analysis gives none (a deviceless GPU
     compile). Each operand counts in full, as XLA's own count does (a fusion that reads a
     slice or a gather's rows is over-counted)."""
-    inner = _inner_computations(hlo_text)
     sizes: dict[str, int] = {}
-    total, computation = 0, ""
-    for line in hlo_text.splitlines():
-        header = _COMPUTATION.match(line)
-        if header and not line[:1].isspace():
-            computation = header.group(1)
-            continue
-        m = re.match(r"^\s*(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*(.*)$", line)
-        if not m:
-            continue
-        name, rhs = m.groups()
-        shapes, op = _result_shapes(rhs)
-        size = sum(math.prod(_dims(d)) * _DTYPE_BYTES.get(t, 4) for t, d in shapes)
+    total = 0
+    for name, rhs, shapes, op, is_top in _top_level(hlo_text):
+        size = sum(_nbytes(t, d) for t, d in shapes)
         sizes[name] = size
-        if computation in inner:
-            continue
-        if op in _NOT_WRITTEN or op in _CONTROL:
+        if not is_top or op in _NOT_WRITTEN or op in _CONTROL:
             continue
         args = re.search(re.escape(op) + r"\((.*?)\)", rhs)
         operands = re.findall(r"%([\w.\-]+)", args.group(1)) if args else []
@@ -283,9 +280,9 @@ def _nav_pieces(wm: Any, params: Any, batch: int) -> list[tuple[str, Callable, t
 
 def nav_bytes(wm: Any, params: Any, batch: int, *, top: int = 8) -> dict[str, Any]:
     """XLA's bytes accessed of one unmasking iteration and of a frame's history K/V and
-    conditioning at `batch`
-    (each compiled alone from abstract arguments: nothing is allocated), and the largest
-    tensors the iteration's kernels write: {"iteration", "history", "iteration_written"}.
+    conditioning at `batch` (each compiled alone from abstract arguments: nothing is
+    allocated), and the largest tensors the iteration's kernels write: {"iteration",
+    "history", "iteration_written"}.
 
     A rollout of H frames with S unmasking steps moves about H x (S x iteration + history)
     bytes; the loop bodies of the real rollout fuse alike (same ops, same shapes). XLA counts
