@@ -238,9 +238,7 @@ class NavWorldModel:
         action f32 [B, A] and tokens int [B, N] (mask id where unknown) with B a multiple of
         the cache's batch; rel_time f32 [] or [B] (default 1.0).
         """
-        action = self._action(action, cache.batch)
-        self._tokens(tokens, action.shape[0], "tokens", allow_mask=True)
-        cond = self.condition(params, action, rel_time=rel_time)
+        cond = self.condition(params, self._action(action, cache.batch), rel_time=rel_time)
         return self.logits_conditioned(params, cache, cond, tokens)
 
     def condition(
@@ -459,7 +457,6 @@ class NavWorldModel:
         """
         history = self._history(history)
         self._rel_time(rel_time, self._action(action, history.shape[0]).shape[0])
-        params = self.inference_params(params)
         key_history, key_decode = jax.random.split(key)
         history_mask = self.inference_history_mask(key_history, history.shape[0])
         cache = self.history_cache(params, history, history_mask=history_mask)
