@@ -9,8 +9,10 @@ batch, it times (compile excluded and reported separately; medians over `--repea
 
 Token counts 8/16 use the compact vocabulary (FSQ 8,8,8,5,5,5 = 64,000 ids); 64/256 the
 target tokenizer's (8,5,5,5 = 1,000 ids), as in the papers' comparison. Each entry also
-records the call's FLOP count from XLA's cost analysis, so the achieved FLOP/s can be set
-against the device's peak. XLA counts a loop body once, whatever its trip count, so the
+records the call's FLOP count from XLA's cost analysis of the unoptimised program (the same
+on every device; the GPU-compiled program's own count leaves out cuBLAS calls), so the
+achieved FLOP/s can be set against the device's peak. XLA counts a loop body once, whatever
+its trip count, so the
 rollout's count is assembled from loop-free pieces (see `_rollout_flops`). Weights are random
 (speed does not depend on them).
 
@@ -30,6 +32,7 @@ runtime.configure()
 import jax  # noqa: E402
 
 from benchmarks.common import report_header, time_fn, write_report  # noqa: E402
+from wmplan.bench import xla  # noqa: E402
 from wmplan.world_models import registry  # noqa: E402
 from wmplan.world_models.fsq_head import HEADS  # noqa: E402
 
@@ -38,12 +41,12 @@ TARGET = {"vocab_size": 1000, "levels": (8, 5, 5, 5)}
 
 
 def _flops(fn, *args) -> float | None:
-    try:
-        cost = fn.lower(*args).compile().cost_analysis()
-        cost = cost[0] if isinstance(cost, list | tuple) else cost
-        return float(cost.get("flops")) if cost and "flops" in cost else None
-    except Exception:  # cost analysis is optional on some backends
-        return None
+    """XLA's count of the unoptimised program (`xla.xla_flops(...)["lowered"]`).
+
+    Not the compiled program's: on a GPU that misses the matrix products that became cuBLAS
+    calls (at batch 240 it reported 2.5-2.9 TFLOP for manip rollouts of 30-78 TFLOP).
+    """
+    return xla.xla_flops(fn, *args)["lowered"]
 
 
 def _rollout_flops(
