@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import pathlib
+import re
 import shlex
 
 import pytest
@@ -38,8 +39,17 @@ def _commands() -> list[tuple[str, list[str]]]:
     """(script name, argv after `timeout N`) of every timed command of every script."""
     found = []
     for script in sorted(CALLS.glob("call*.sh")):
+        defined = {"B": "python3 -m wmplan.cli bench"}  # env.sh's
         for line in script.read_text().splitlines():
-            words = shlex.split(line.replace("$B", "python3 -m wmplan.cli bench"), comments=True)
+            for name, value in defined.items():
+                line = line.replace(f"${name} ", f"{value} ")
+            words = shlex.split(line, comments=True)
+            if len(words) == 1 and re.fullmatch(r"[A-Z0-9]+=.+", words[0]):  # S8="planning ..."
+                name, value = words[0].split("=", 1)
+                defined[name] = value
+                continue
+            while words and ("=" in words[0] or words[0] == "base"):  # VAR=value, call8's base
+                words = words[1:]
             if not words or words[0] != "timeout":
                 continue
             argv = words[2:]

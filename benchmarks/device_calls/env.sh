@@ -4,6 +4,9 @@ ROOT=$PWD  # the carried checkout (.whl/); the call works in /tmp/src
 python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade --target /tmp/site $PWD/.whl/*.whl >/dev/null 2>&1
 rm -rf /tmp/src; mkdir -p /tmp/src && tar xf .whl/src.tar -C /tmp/src
 export PYTHONPATH=/tmp/site:/tmp/src PYTHONUNBUFFERED=1 JAX_PLATFORMS=cuda TQDM_DISABLE=1
+# JAX's persistent compilation cache, outside the re-extracted tree: a later call on the same
+# warm machine skips every compile it has seen (CompACT-16's training step took 86-93 s).
+export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache
 B="python3 -m wmplan.cli bench"
 nvidia-smi --query-gpu=name,memory.total --format=csv > $OUT/gpu_$CALL.txt 2>&1
 cd /tmp/src
