@@ -103,14 +103,19 @@ def _programs(init_fn, loss_fn, optim, data) -> dict:
     The state is initialised once (`jit(init)`, as `fit` does without a mesh) and copied
     into each variant's shardings (a copy program compiles in a fraction of the init's time).
     """
-    tx = make_optimizer(optim)
+    tx = make_optimizer(optim)  # the state is the same with either norm (fit: FSDP unfused)
     keys = jax.random.split(jax.random.key(0))
 
     def init_state(k_init, k_state):
         return TrainState.create(init_fn(k_init), tx, k_state, ema=optim.ema_decay is not None)
 
     decay = optim.ema_decay if optim.ema_decay is not None else 0.0
-    step_fn = functools.partial(loop.train_step, tx=tx, loss_fn=loss_fn, ema_decay=decay)
+
+    def step_fn_for(fsdp: bool):  # as fit builds it
+        tx = make_optimizer(optim, fused_norm=not fsdp)
+        return functools.partial(
+            loop.train_step, tx=tx, loss_fn=loss_fn, ema_decay=decay, fused_norm=not fsdp
+        )
 
     def copy(state, shardings):  # fresh buffers: each variant donates its own
         return jax.jit(lambda s: jax.tree.map(jnp.copy, s), out_shardings=shardings)(state)
@@ -124,7 +129,7 @@ def _programs(init_fn, loss_fn, optim, data) -> dict:
         else:
             state = copy(state0, shardings)
         t0 = time.perf_counter()
-        compiled, put, _ = loop._compile_step(step_fn, abstract, shardings, data, mesh)
+        compiled, put, _ = loop._compile_step(step_fn_for(fsdp), abstract, shardings, data, mesh)
         out[variant] = {"state": state, "compiled": compiled, "put": put, "times": []}
         out[variant]["abstract"] = abstract
         out[variant]["compile_s"] = time.perf_counter() - t0
@@ -134,7 +139,7 @@ def _programs(init_fn, loss_fn, optim, data) -> dict:
     # DP without in_shardings (taken from the placed state and a `shard_batch` batch).
     mesh = make_mesh(1)
     _, shardings = loop._abstract_state(init_state, keys, mesh, False)
-    jitted = jit_sharded_step(step_fn, mesh, shardings)
+    jitted = jit_sharded_step(step_fn_for(False), mesh, shardings)
     put = functools.partial(shard_batch, mesh=mesh)
     t0 = time.perf_counter()
     compiled = jitted.lower(out["dp"]["abstract"], put(data)).compile()

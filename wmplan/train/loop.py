@@ -47,7 +47,7 @@ from tqdm.auto import tqdm
 
 from wmplan.train.checkpoint import CheckpointManager, _atomic_write_text, normalize_config
 from wmplan.train.logging import MetricsLog, tensorboard_writer
-from wmplan.train.optim import OptimConfig, make_optimizer, make_schedule
+from wmplan.train.optim import OptimConfig, global_norm, make_optimizer, make_schedule
 from wmplan.train.sharding import (
     batch_shardings,
     is_primary,
@@ -71,6 +71,7 @@ def train_step(
     loss_fn: LossFn,
     *,
     ema_decay: float | jax.Array = 0.999,
+    fused_norm: bool = True,
 ) -> tuple[TrainState, dict[str, jax.Array]]:
     """One optimizer update. Pure: jit it with `tx`, `loss_fn` bound (e.g. `functools.partial`).
 
@@ -81,6 +82,8 @@ def train_step(
         loss_fn: `(params, batch, key) -> (loss f32 [], metrics {name: scalar})`; `key` is
             `fold_in(state.rng, state.step)`.
         ema_decay: see `TrainState.apply_gradients` (ignored without `ema_params`).
+        fused_norm: `grad_norm` as one reduction over the concatenated gradients
+            (`optim.global_norm`); False for parameters sharded over devices (FSDP).
 
     Returns:
         `(new_state, metrics)`: `metrics` holds `loss_fn`'s metrics plus `loss` and `grad_norm`
@@ -103,7 +106,7 @@ def train_step(
     new_state = state.apply_gradients(grads, tx, ema_decay=ema_decay)
     out = {k: jnp.asarray(v, jnp.float32) for k, v in metrics.items()}
     out["loss"] = jnp.asarray(loss, jnp.float32)
-    out["grad_norm"] = optax.tree.norm(grads).astype(jnp.float32)
+    out["grad_norm"] = global_norm(grads, fused=fused_norm)
     return new_state, out
 
 
@@ -267,7 +270,7 @@ def fit(
 
     out = pathlib.Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    tx = make_optimizer(optim, trainable)
+    tx = make_optimizer(optim, trainable, fused_norm=not fsdp)  # FSDP: no gathering norm
     schedule = make_schedule(optim)
     init_key, state_key = jax.random.split(jax.random.key(seed))
 
@@ -321,6 +324,7 @@ def fit(
                 log=log,
                 tb=tb,
                 mesh=mesh,
+                fsdp=fsdp,
             )
         finally:
             log.close()
@@ -416,9 +420,12 @@ def _run(
     log,
     tb,
     mesh,
+    fsdp,
 ) -> TrainState:
     """The host loop of `fit` from `start` to `steps` (arguments as there)."""
-    step_fn = functools.partial(train_step, tx=tx, loss_fn=loss_fn, ema_decay=ema_decay)
+    step_fn = functools.partial(
+        train_step, tx=tx, loss_fn=loss_fn, ema_decay=ema_decay, fused_norm=not fsdp
+    )
     first = get_batch(start)
     t = time.perf_counter()
     compiled, put, batch = _compile_step(step_fn, abstract, state_shardings, first, mesh)

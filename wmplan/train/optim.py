@@ -15,7 +15,10 @@ Weight decay (decoupled, AdamW) is applied only to parameters with `ndim >= 2` (
 embedding tables); biases, LayerNorm/RMSNorm scales and other 1-D (or scalar) parameters are
 masked off, as in the GPT-2/ViT recipes. `decay_mask` is the mask.
 
-Clipping uses the global norm of the raw gradients, before Adam's scaling.
+Clipping uses the global norm of the raw gradients, before Adam's scaling. `global_norm`
+computes it as one reduction over the leaves concatenated: XLA makes a per-leaf sum of squares
+one kernel a leaf (446 of the 3,115 kernels of a CompACT-16 training step on an H100), which
+the host launches one by one; `clip_by_global_norm` is optax's with that norm.
 """
 
 from __future__ import annotations
@@ -29,7 +32,14 @@ import jax
 import jax.numpy as jnp
 import optax
 
-__all__ = ["OptimConfig", "decay_mask", "make_optimizer", "make_schedule"]
+__all__ = [
+    "OptimConfig",
+    "clip_by_global_norm",
+    "decay_mask",
+    "global_norm",
+    "make_optimizer",
+    "make_schedule",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -123,6 +133,46 @@ def make_schedule(cfg: OptimConfig) -> optax.Schedule:
     return schedule
 
 
+def global_norm(tree: Any, *, squared: bool = False, fused: bool = True) -> jax.Array:
+    """The l2 norm of every leaf of `tree` together, f32 [] (the square with `squared`).
+
+    `fused`: one reduction over the leaves raveled and concatenated in f32, so the compiled
+    program has a few kernels for it however many leaves there are (XLA splits a fusion of
+    more than ~100 operands) instead of one a leaf; the same value as `optax.tree.norm` up to
+    the order of the additions. With leaves sharded over devices (FSDP) the concatenation
+    gathers every leaf onto every device, so `fit` passes `fused=False` there: one sum of
+    squares a leaf (`optax.tree.norm`). An empty tree has norm 0.
+    """
+    if not fused:
+        total = optax.tree.norm(tree, squared=True).astype(jnp.float32)
+    else:
+        leaves = [jnp.ravel(x).astype(jnp.float32) for x in jax.tree.leaves(tree)]
+        if not leaves:
+            return jnp.zeros((), jnp.float32)
+        total = jnp.sum(jnp.square(jnp.concatenate(leaves)))
+    return total if squared else jnp.sqrt(total)
+
+
+def clip_by_global_norm(max_norm: float, *, fused: bool = True) -> optax.GradientTransformation:
+    """`optax.clip_by_global_norm(max_norm)` with `global_norm(..., fused=fused)`; the same
+    (empty) state, so checkpoints do not depend on `fused`.
+
+    Updates whose global norm is below `max_norm` pass unchanged; the others are scaled by
+    `max_norm / norm`, as optax does (the norm masked before the division, so the unused
+    branch stays finite under differentiation).
+    """
+
+    def update_fn(updates, state, params=None):
+        del params
+        squared = global_norm(updates, squared=True, fused=fused)
+        trigger = squared < max_norm**2
+        norm = jnp.sqrt(jnp.where(trigger, 1.0, squared))
+        clip = lambda t: jax.lax.select(trigger, t, (t / norm.astype(t.dtype)) * max_norm)  # noqa: E731
+        return jax.tree.map(clip, updates), state
+
+    return optax.GradientTransformation(optax.init_empty_state, update_fn)
+
+
 def decay_mask(params: Any) -> Any:
     """Which parameters get weight decay: True for leaves with `ndim >= 2`.
 
@@ -136,12 +186,15 @@ def decay_mask(params: Any) -> Any:
 
 
 def make_optimizer(
-    cfg: OptimConfig, trainable: Callable[[Any], Any] | None = None
+    cfg: OptimConfig, trainable: Callable[[Any], Any] | None = None, *, fused_norm: bool = True
 ) -> optax.GradientTransformation:
     """AdamW with `make_schedule(cfg)`, decay masked to >= 2-D params, global-norm clipping.
 
     Args:
         cfg: the optimizer config.
+        trainable: params -> pytree of bools; False leaves get zero updates.
+        fused_norm: the clipping norm as one reduction (`global_norm`'s `fused`; False for
+            parameters sharded over devices). The state is the same either way.
 
     Returns:
         An optax transformation. Its `update` needs `params` (for weight decay):
@@ -160,7 +213,7 @@ def make_optimizer(
     tx = (
         adamw
         if cfg.grad_clip is None
-        else optax.chain(optax.clip_by_global_norm(cfg.grad_clip), adamw)
+        else optax.chain(clip_by_global_norm(cfg.grad_clip, fused=fused_norm), adamw)
     )
     if trainable is None:
         return tx
