@@ -12,9 +12,8 @@ target tokenizer's (8,5,5,5 = 1,000 ids), as in the papers' comparison. Each ent
 records the call's FLOP count from XLA's cost analysis of the unoptimised program (the same
 on every device; the GPU-compiled program's own count leaves out cuBLAS calls), so the
 achieved FLOP/s can be set against the device's peak. XLA counts a loop body once, whatever
-its trip count, so the
-rollout's count is assembled from loop-free pieces (see `_rollout_flops`). Weights are random
-(speed does not depend on them).
+its trip count, so the rollout's count is assembled from loop-free pieces (see
+`_rollout_flops`). Weights are random (speed does not depend on them).
 
     python -m benchmarks.world_models --presets small paper --out benchmarks/results/wm.json
     python -m benchmarks.world_models --kinds manip --heads full factorized --tokens 16 64
