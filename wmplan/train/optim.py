@@ -17,8 +17,8 @@ masked off, as in the GPT-2/ViT recipes. `decay_mask` is the mask.
 
 Clipping uses the global norm of the raw gradients, before Adam's scaling. `global_norm`
 computes it as one reduction over the leaves concatenated: XLA makes a per-leaf sum of squares
-one kernel a leaf (446 of the 3,115 kernels of a CompACT-16 training step on an H100), which
-the host launches one by one; `clip_by_global_norm` is optax's with that norm.
+one kernel a leaf (446 of the 3,115 kernels of a CompACT-16 training step, counted for an
+H100), which the host launches one by one; `clip_by_global_norm` is optax's with that norm.
 """
 
 from __future__ import annotations
