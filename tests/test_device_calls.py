@@ -15,6 +15,7 @@ import shlex
 
 import pytest
 
+from benchmarks import scaling as scaling_bench
 from benchmarks import sharding as sharding_bench
 from benchmarks import world_models as wm_bench
 from wmplan import cli
@@ -23,6 +24,7 @@ from wmplan.experiments import compact_manip, compact_nav
 CALLS = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "device_calls"
 MAINS = {
     ("-m", "benchmarks.sharding"): sharding_bench.main,
+    ("-m", "benchmarks.scaling"): scaling_bench.main,
     ("-m", "benchmarks.world_models"): wm_bench.main,
     ("experiments/compact_nav.py",): compact_nav.main,
     ("experiments/compact_manip.py",): compact_manip.main,
