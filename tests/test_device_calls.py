@@ -45,6 +45,10 @@ def _commands() -> list[tuple[str, list[str]]]:
         for line in script.read_text().splitlines():
             for name, value in defined.items():
                 line = line.replace(f"${name} ", f"{value} ")
+            computed = re.match(r"([A-Z][A-Z0-9]*)=\$\(", line)  # N=$(nvidia-smi ...), C=$((..))
+            if computed:  # known only on the device: a device count of 2 stands in for it
+                defined[computed.group(1)] = "2"
+                continue
             words = shlex.split(line, comments=True)
             if len(words) == 1 and re.fullmatch(r"[A-Z0-9]+=.+", words[0]):  # S8="planning ..."
                 name, value = words[0].split("=", 1)

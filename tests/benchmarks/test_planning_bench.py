@@ -6,6 +6,7 @@ import json
 import math
 
 import jax.numpy as jnp
+import pytest
 
 from benchmarks import planning as bench
 from wmplan.bench import models, timing
@@ -47,6 +48,7 @@ def test_planning_benchmark_smoke(tmp_path, capsys):
     c = report["closed_loop"]
     assert (c["episodes"], c["episodes_run"], c["chunk"], c["chunks"]) == (3, 4, 2, 2)
     assert c["steps"] == 2 and c["chunk_halved_from"] == [] and not c["stopped_early"]
+    assert c["devices"] == 1
     assert c["planned_chunks"] == 2 and c["partial"] is False
     assert math.isclose(c["wall_s_per_chunk"], c["wall_s"] / 2)
     log = capsys.readouterr().out  # progress after the compile and each chunk but the last
@@ -95,3 +97,11 @@ def test_attention_flag_reaches_the_world_model():
     )
     default = cli.parser("planning").parse_args([])
     assert planning.model_spec(default, "small", 8, "full").attention == "xla"
+
+
+@pytest.mark.parametrize("devices", ["0", "2", "64"])  # 2 does not divide the chunk of 3
+def test_closed_loop_devices_are_checked_first(devices, tmp_path):
+    argv = ["--presets", "tiny", "--closed-loop-episodes", "3", "--closed-loop-chunk", "3"]
+    with pytest.raises(ValueError, match="--closed-loop-devices"):
+        bench.main([*argv, "--closed-loop-devices", devices, "--out", str(tmp_path / "p.json")])
+    assert not (tmp_path / "p.json").exists()

@@ -117,6 +117,13 @@ def add_planning(p: argparse.ArgumentParser) -> None:
     p.add_argument("--closed-loop-steps", type=int, default=32)
     p.add_argument("--closed-loop-chunk", type=int, default=32, help="episodes per call")
     p.add_argument(
+        "--closed-loop-devices",
+        type=int,
+        default=1,
+        help="split each chunk's episodes over this many devices (a mesh; the chunk must be "
+        "a multiple of it)",
+    )
+    p.add_argument(
         "--closed-loop-max-s",
         type=float,
         default=300.0,

@@ -5,9 +5,12 @@ jitted call (the chunk is halved on an out-of-memory error). The first chunk com
 time, which includes one chunk's run, is `compile_s`); then all E episodes run as
 ceil(E / chunk) calls, timed together: wall time, episodes/s and acts/s. No further chunk
 starts after `--closed-loop-max-s` (then `stopped_early`, and the rate is over the chunks
-that ran). `progress(summary)`, if given, is called after the compile and after every chunk
-with the summary so far (`planning.run` prints it and rewrites the JSON, so a run killed
-mid-way keeps its per-chunk rate). Memory grows linearly with the chunk: XLA's CPU memory
+that ran). `--closed-loop-devices k` splits every chunk over a k-device mesh
+(`make_closed_loop(mesh=)`: each device runs chunk / k episodes, the same keys and metrics as
+on one device), for the rate on several GPUs of one host. `progress(summary)`, if given, is
+called after the compile and after every chunk with the summary so far (`planning.run`
+prints it and rewrites the JSON, so a run killed mid-way keeps its per-chunk rate).
+Memory grows linearly with the chunk: XLA's CPU memory
 analysis of the `small` 8-token, T = 32 program puts its temporaries at ~1 GB an episode
 with the full head ([240, 8, 64,000] f32 logits per unmasking iteration) and ~0.4 GB with
 the factorised one, so the default chunk of 32 fits an 80 GB card with either.
@@ -33,6 +36,7 @@ from wmplan.bench.planning import PlanSpec, rollout_bytes
 from wmplan.envs import registry as env_registry
 from wmplan.planning import mpc
 from wmplan.planning.agent import Agent
+from wmplan.train.sharding import make_mesh
 
 GOAL_EPISODES, GOAL_WALL_S = 1000, 120.0  # issue 5's "1,000 episodes in <= 2 minutes"
 
@@ -40,6 +44,19 @@ GOAL_EPISODES, GOAL_WALL_S = 1000, 120.0  # issue 5's "1,000 episodes in <= 2 mi
 def is_oom(e: Exception) -> bool:
     text = str(e)
     return "RESOURCE_EXHAUSTED" in text or "out of memory" in text.lower()
+
+
+def first_chunk(args) -> int:
+    """The chunk the closed loop starts with; raises ValueError naming the flag unless
+    `--closed-loop-devices` is a device count of this host that divides it."""
+    chunk = max(1, min(args.closed_loop_chunk, args.closed_loop_episodes))
+    devices = args.closed_loop_devices
+    if not 1 <= devices <= jax.device_count() or chunk % devices:
+        raise ValueError(
+            f"--closed-loop-devices: expected 1..{jax.device_count()} (the devices here) that "
+            f"divides the chunk of {chunk} episodes, got {devices}"
+        )
+    return chunk
 
 
 def bench_closed_loop(
@@ -57,11 +74,13 @@ def bench_closed_loop(
     agent = Agent(m.tok, m.tok_params, m.wm, m.wm_params, agent_config, compiler_options=options)
     env = env_registry.make("nav", image_size=agent.image_size, layout_split="heldout")
     episodes, steps = args.closed_loop_episodes, args.closed_loop_steps
-    chunk, halved = max(1, min(args.closed_loop_chunk, episodes)), []
+    chunk, halved = first_chunk(args), []
+    devices = args.closed_loop_devices
+    mesh = make_mesh(devices) if devices > 1 else None
     k_compile, key = jax.random.split(jax.random.key(args.seed + 1))
     while True:
         run = mpc.make_closed_loop(
-            env, agent, episodes=chunk, max_steps=steps, compiler_options=options
+            env, agent, episodes=chunk, max_steps=steps, compiler_options=options, mesh=mesh
         )
         try:
             t0 = time.perf_counter()
@@ -69,7 +88,7 @@ def bench_closed_loop(
             compile_s = time.perf_counter() - t0
             break
         except Exception as e:
-            if not is_oom(e) or chunk == 1:
+            if not is_oom(e) or chunk // 2 < devices or (chunk // 2) % devices:
                 raise
             halved.append(chunk)
             chunk //= 2
@@ -93,6 +112,7 @@ def bench_closed_loop(
         "episodes": episodes,
         "steps": steps,
         "chunk": chunk,
+        "devices": devices,  # the chunk's episodes split over this many
         "planned_chunks": planned,
         "chunk_halved_from": halved,  # chunk sizes that ran out of memory
         "compile_s": compile_s,  # first chunk: compile + one chunk's run

@@ -343,6 +343,8 @@ def run(args) -> dict:
     from wmplan.bench import closed_loop, plots
 
     json_path, prefix = timing.output_paths(args.out, "planning")
+    if args.closed_loop_episodes > 0:
+        closed_loop.first_chunk(args)  # a bad --closed-loop-devices fails before any work
     report = {
         **timing.report_header(),
         "args": timing.arguments(args),
