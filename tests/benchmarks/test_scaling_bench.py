@@ -1,5 +1,6 @@
-"""`benchmarks/scaling.py`: data-parallel scaling rows on 2 emulated CPU devices (in a fresh
-interpreter, as the device count is fixed at JAX's start), and its argument check."""
+"""`benchmarks/scaling.py` and `wmplan bench planning --closed-loop-devices` on 2 emulated CPU
+devices (in a fresh interpreter, as the device count is fixed at JAX's start), and the
+scaling benchmark's argument check."""
 
 import math
 import pathlib
@@ -10,8 +11,13 @@ from benchmarks import scaling
 from tests.train._workers import run_worker
 
 
-def test_scaling_rows_on_two_devices():
-    one, two = run_worker(pathlib.Path(__file__).with_name("_scaling_worker.py"), 2)
+@pytest.fixture(scope="module")
+def report():
+    return run_worker(pathlib.Path(__file__).with_name("_scaling_worker.py"), 2)
+
+
+def test_scaling_rows_on_two_devices(report):
+    one, two = report["scaling"]
     assert (one["devices"], one["global_batch"]) == (1, 2)
     assert (two["devices"], two["global_batch"]) == (2, 4)  # the same per-device batch
     assert one["efficiency"] == 1.0 and "check" not in one
@@ -29,3 +35,12 @@ def test_scaling_rows_on_two_devices():
 def test_device_counts_beyond_the_host_are_refused():
     with pytest.raises(ValueError, match="--devices"):
         scaling.main(["--preset", "tiny", "--devices", "1", "64"])
+
+
+def test_closed_loop_split_over_two_devices_matches_one(report):
+    one, two = report["closed_loop"]["1"], report["closed_loop"]["2"]
+    assert (one["devices"], two["devices"]) == (1, 2)
+    assert one["episodes_run"] == two["episodes_run"] == 4
+    # the same episode keys on one device and on two: the same outcomes
+    assert two["success_rate"] == one["success_rate"]
+    assert two["episodes_per_s"] > 0 and two["acts_per_s"] > 0
