@@ -85,7 +85,7 @@ def bench(preset: str, k: int, per_device: int, updates: int, warmup: int, fsdp:
     t0 = time.perf_counter()
     state, compiled, put = _program(init_fn, loss_fn, optim, data, k, fsdp)
     compile_s = time.perf_counter() - t0
-    row = {"devices": k, "global_batch": per_device * k, "compile_s": compile_s}
+    row = {"devices": k, "global_batch": per_device * k, "compile_s": compile_s}  # + init
     if check and k > 1:  # the same update on one device, from the same state
         _, one_compiled, one_put = _program(init_fn, loss_fn, optim, data, 1, fsdp)
         ref_state, ref_metrics = one_compiled(
@@ -102,8 +102,8 @@ def bench(preset: str, k: int, per_device: int, updates: int, warmup: int, fsdp:
             "max_param_diff": max(jax.tree.leaves(diff)),
         }
     for _ in range(warmup):
-        state, metrics = compiled(state, put(data))
-    jax.block_until_ready((state, metrics))
+        state, _ = compiled(state, put(data))
+    jax.block_until_ready(state)
     t0 = time.perf_counter()
     for _ in range(updates):  # as fit: back to back, one wait at the end
         state, metrics = compiled(state, put(data))
