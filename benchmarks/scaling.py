@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import ast
-import functools
 import time
 
 from wmplan import runtime
@@ -35,9 +34,8 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks.common import report_header, write_report  # noqa: E402
-from benchmarks.sharding import _model  # noqa: E402
+from benchmarks.sharding import _model, fit_step_fn  # noqa: E402
 from wmplan.train import loop  # noqa: E402
-from wmplan.train.optim import make_optimizer  # noqa: E402
 from wmplan.train.sharding import make_mesh  # noqa: E402
 from wmplan.train.state import TrainState  # noqa: E402
 
@@ -58,7 +56,7 @@ def _device_counts(requested: list[int] | None) -> list[int]:
 
 def _program(init_fn, loss_fn, optim, data, k: int, fsdp: bool):
     """`(state, compiled, put)`: fit's state and update on a k-device mesh (k = 1: no mesh)."""
-    tx = make_optimizer(optim, fused_norm=not fsdp)  # as fit builds it
+    tx, step_fn = fit_step_fn(optim, loss_fn, fsdp)
     keys = jax.random.split(jax.random.key(0))
 
     def init_state(k_init, k_state):
@@ -67,9 +65,6 @@ def _program(init_fn, loss_fn, optim, data, k: int, fsdp: bool):
     mesh = make_mesh(k) if k > 1 else None
     abstract, shardings = loop._abstract_state(init_state, keys, mesh, fsdp and k > 1)
     state = jax.jit(init_state, out_shardings=shardings)(*keys)
-    step_fn = functools.partial(
-        loop.train_step, tx=tx, loss_fn=loss_fn, ema_decay=0.0, fused_norm=not fsdp
-    )
     compiled, put, _ = loop._compile_step(step_fn, abstract, shardings, data, mesh)
     return state, compiled, put
 

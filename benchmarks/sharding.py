@@ -97,6 +97,17 @@ def _model(name: str, preset: str, batch: int, rng: np.random.Generator, overrid
     return (lambda k: tok.init(k, sample)), tok.loss, optim_config(run), data
 
 
+def fit_step_fn(optim, loss_fn, fsdp: bool):
+    """`(tx, step_fn)` as `fit` builds them: AdamW, and the gradient norm fused unless the
+    parameters are split over devices (`fsdp`); `step_fn(state, batch)` is unjitted."""
+    tx = make_optimizer(optim, fused_norm=not fsdp)
+    decay = optim.ema_decay if optim.ema_decay is not None else 0.0
+    step_fn = functools.partial(
+        loop.train_step, tx=tx, loss_fn=loss_fn, ema_decay=decay, fused_norm=not fsdp
+    )
+    return tx, step_fn
+
+
 def _programs(init_fn, loss_fn, optim, data) -> dict:
     """fit's own state construction and compiled update for every variant.
 
@@ -109,13 +120,8 @@ def _programs(init_fn, loss_fn, optim, data) -> dict:
     def init_state(k_init, k_state):
         return TrainState.create(init_fn(k_init), tx, k_state, ema=optim.ema_decay is not None)
 
-    decay = optim.ema_decay if optim.ema_decay is not None else 0.0
-
-    def step_fn_for(fsdp: bool):  # as fit builds it
-        tx = make_optimizer(optim, fused_norm=not fsdp)
-        return functools.partial(
-            loop.train_step, tx=tx, loss_fn=loss_fn, ema_decay=decay, fused_norm=not fsdp
-        )
+    def step_fn_for(fsdp: bool):
+        return fit_step_fn(optim, loss_fn, fsdp)[1]
 
     def copy(state, shardings):  # fresh buffers: each variant donates its own
         return jax.jit(lambda s: jax.tree.map(jnp.copy, s), out_shardings=shardings)(state)
