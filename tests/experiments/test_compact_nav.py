@@ -49,6 +49,22 @@ def test_pipeline_runs_end_to_end_and_resumes(tmp_path):
     assert {d: steps_logged(d) for d in before} == before
     assert again["rows"][0]["ate"] == pytest.approx(row["ate"])
     assert (tmp_path / "stages" / "plan_compact8.json").is_file()
+    # the closed loop is a stage of its own: asking for it (and skipping the evaluations)
+    # reuses the cached open-loop row and adds the closed-loop columns to the table
+    looped = dataclasses.replace(
+        _TINY, closed_loop_episodes=2, closed_loop_steps=2, skip=("tokenizer_eval", "wm_eval")
+    )
+    lines.clear()
+    (row3,) = compact_nav.run(looped, tmp_path, progress=False, log=lines.append)["rows"]
+    assert row3["ate"] == row["ate"] and row3["plan_latency"] == row["plan_latency"]
+    cl = row3["closed_loop"]
+    assert cl["episodes"] == 2 and cl["max_steps"] == 2 and 0.0 <= cl["success_rate"] <= 1.0
+    assert math.isfinite(cl["final_dist"]) and cl["final_dist"] >= 0
+    assert not any("evaluating" in line for line in lines)
+    assert any("closed loop with the compact8" in line for line in lines)
+    assert (tmp_path / "stages" / "closed_loop_compact8.json").is_file()
+    assert "| compact8 | 8 |" in (table := (tmp_path / "table.md").read_text())
+    assert f"{cl['success_rate']:.2f} (2)" in table
     # a changed setting invalidates the cached evaluations (the planning pairs here)
     fewer = dataclasses.replace(_TINY, pairs=2)
     assert (
@@ -101,6 +117,7 @@ def test_decode_steps_cap_applies_only_to_many_token_models():
         ({"max_wm_decode_steps": 0}, "max_wm_decode_steps"),
         ({"closed_loop_on": ("compact32",)}, "closed_loop_on"),
         ({"wm_on": ("compact7",)}, "wm_on"),
+        ({"skip": ("planning",)}, "skip"),
     ],
 )
 def test_bad_settings_name_the_field(change, message):
@@ -112,7 +129,8 @@ def test_flags_override_the_preset():
     p = argparse.ArgumentParser()
     compact_nav.add_arguments(p)
     args = p.parse_args(["--preset", "quickstart", "--wm-steps", "7", "--tokens", "16",
-                         "--model-preset", "small"])  # fmt: skip
+                         "--model-preset", "small", "--skip", "wm_eval"])  # fmt: skip
     cfg = compact_nav.config_from_args(args)
     assert cfg.wm_steps == 7 and cfg.tokens == (16,) and cfg.preset == "small"
+    assert cfg.skip == ("wm_eval",)
     assert cfg.pairs == compact_nav.PRESETS["quickstart"].pairs

@@ -174,6 +174,43 @@ def _plot_trajectories(result: dict, path: pathlib.Path, count: int = 8) -> None
     os.replace(tmp, path)
 
 
+def evaluate_closed_loop(
+    agent: Agent,
+    *,
+    episodes: int,
+    steps: int = 32,
+    env_overrides: dict[str, Any] | None = None,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Closed-loop goal reaching: `episodes` held-out MJX nav episodes of `steps` steps,
+    re-planned every step (`mpc.closed_loop`, one jitted program).
+
+    Returns {"episodes", "max_steps", "success_rate", "mean_steps_to_success" (None when no
+    episode succeeded), "final_dist", "start_dist" (mean goal distances, metres),
+    "wall_s_incl_compile"}.
+    """
+    from wmplan.envs import registry as env_registry
+
+    overrides = {"image_size": agent.image_size, "layout_split": "heldout"}
+    env = env_registry.make("nav", **{**overrides, **(env_overrides or {})})
+    t0 = time.perf_counter()
+    m = mpc.closed_loop(env, agent, jax.random.key(seed + 1), episodes=episodes, max_steps=steps)
+    m = jax.device_get(m)
+    wall = time.perf_counter() - t0
+    to_success = np.asarray(m["steps_to_success"])
+    reached = to_success[to_success >= 0]
+    start_dist = np.linalg.norm(m["poses"][:, 0, :2] - m["goal"][:, :2], axis=-1)
+    return {
+        "episodes": episodes,
+        "max_steps": steps,
+        "success_rate": float(np.mean(m["success"])),
+        "mean_steps_to_success": float(reached.mean()) if reached.size else None,
+        "final_dist": float(np.mean(m["final_dist"])),
+        "start_dist": float(np.mean(start_dist)),
+        "wall_s_incl_compile": wall,
+    }
+
+
 def evaluate_planning(
     wm_run: str,
     data: str,
@@ -227,29 +264,10 @@ def evaluate_planning(
         "closed_loop": None,
     }  # fmt: skip
     if closed_loop_episodes:
-        from wmplan.envs import registry as env_registry
-
-        overrides = {"image_size": agent.image_size, "layout_split": "heldout"}
-        env = env_registry.make("nav", **{**overrides, **(env_overrides or {})})
-        t0 = time.perf_counter()
-        m = mpc.closed_loop(
-            env, agent, jax.random.key(seed + 1), episodes=closed_loop_episodes,
-            max_steps=closed_loop_steps,
+        report["closed_loop"] = evaluate_closed_loop(
+            agent, episodes=closed_loop_episodes, steps=closed_loop_steps,
+            env_overrides=env_overrides, seed=seed,
         )  # fmt: skip
-        m = jax.device_get(m)
-        wall = time.perf_counter() - t0
-        steps = np.asarray(m["steps_to_success"])
-        reached = steps[steps >= 0]
-        start_dist = np.linalg.norm(m["poses"][:, 0, :2] - m["goal"][:, :2], axis=-1)
-        report["closed_loop"] = {
-            "episodes": closed_loop_episodes,
-            "max_steps": closed_loop_steps,
-            "success_rate": float(np.mean(m["success"])),
-            "mean_steps_to_success": float(reached.mean()) if reached.size else None,
-            "final_dist": float(np.mean(m["final_dist"])),
-            "start_dist": float(np.mean(start_dist)),
-            "wall_s_incl_compile": wall,
-        }  # fmt: skip
     if out is not None:
         out_dir = pathlib.Path(out)
         out_dir.mkdir(parents=True, exist_ok=True)

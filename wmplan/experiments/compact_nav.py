@@ -10,13 +10,16 @@ after an interruption or a deadline picks up where it stopped):
   4. train a nav world model (CDiT) on the tokens of each tokenizer;
   5. evaluate the world models on held-out layouts (token accuracy, rollout PSNR, strips);
   6. plan with each world model (CEM, NWM protocol: start and goal frames H = 8 steps apart
-     on held-out trajectories; ATE / RPE of the planned trajectory, plan latency) and run
-     closed-loop goal reaching in MJX on held-out layouts (success rate, steps).
+     on held-out trajectories; ATE / RPE of the planned trajectory, plan latency);
+  7. closed-loop goal reaching in MJX on held-out layouts with each (success rate, steps),
+     after every world model's open-loop row (it is the longest stage).
+
+``--skip tokenizer_eval wm_eval`` leaves out stages 3 and 5 (a run for the table alone).
 
 Results land in ``<out>/eval/`` (tokenizer_eval.json, reconstructions.png),
 ``<out>/wm_eval/`` (world_model_eval.json, rollouts.png) and ``<out>/plan_<tokenizer>/``
-(planning.json, trajectories.png, candidates.png); the summary table is ``<out>/table.md``,
-rewritten after each planning row.
+(planning.json, trajectories.png, candidates.png); the summary table is ``<out>/table.md``
+(and ``planning_summary.json``), rewritten after each planning and each closed-loop row.
 
 Settings come in presets (`PRESETS`): ``quickstart`` (tiny models, a CPU finishes in
 minutes; what ``wmplan quickstart`` runs without a GPU), ``small`` (one GPU, ~20 minutes)
@@ -68,6 +71,8 @@ class NavExperiment:
       closed_loop_on: tokenizer names to run closed loop for (None: all).
       tokenizer_eval_frames: held-out frames for the tokenizer evaluation.
       latency_repeats: timed `act` calls for the plan latency (median reported).
+      skip: evaluation stages not to run: "tokenizer_eval", "wm_eval" (a short run that
+        only needs the planning table, or one whose evaluations an earlier run recorded).
       deadline: seconds of wall time after which no new stage starts (None: no limit).
     """
 
@@ -94,6 +99,7 @@ class NavExperiment:
     closed_loop_on: tuple[str, ...] | None = None
     tokenizer_eval_frames: int = 256
     latency_repeats: int = 20
+    skip: tuple[str, ...] = ()
     deadline: float | None = None
 
     @property
@@ -133,12 +139,17 @@ class NavExperiment:
             if chosen and not set(chosen) & set(names):
                 raise ValueError(f"{field} selects none of the tokenizers this experiment "
                                  f"trains {names}; got {tuple(chosen)}")  # fmt: skip
+        unknown = set(self.skip) - set(SKIPPABLE)
+        if unknown:
+            raise ValueError(f"skip takes stages from {SKIPPABLE}; got {sorted(unknown)}")
         if self.steps_per_episode < 13:
             raise ValueError(
                 f"steps_per_episode must be >= 13 (4 history frames + 8 planned steps + 1); "
                 f"got {self.steps_per_episode}"
             )
 
+
+SKIPPABLE = ("tokenizer_eval", "wm_eval")
 
 PRESETS: dict[str, NavExperiment] = {
     # CPU minutes (2 cores): tiny models, few steps; shows the pipeline, not the paper's
@@ -229,10 +240,10 @@ def run(
     """
     config.validate()
     from wmplan.data.collect import collect
-    from wmplan.eval.planning import evaluate_planning
+    from wmplan.eval.planning import evaluate_closed_loop, evaluate_planning
     from wmplan.eval.tokenizer import evaluate_tokenizers
     from wmplan.eval.world_model import evaluate_world_models
-    from wmplan.planning.agent import AgentConfig
+    from wmplan.planning.agent import Agent, AgentConfig
     from wmplan.tokenizers import registry
     from wmplan.train.tokenizer import TokenizerRun, train_tokenizer
     from wmplan.train.tokenizer import make_from_config as make_tokenizer_from_config
@@ -283,10 +294,17 @@ def run(
             )  # fmt: skip
             train_tokenizer(str(train_data), str(run_dir), run_cfg, progress=progress)
             tokenizers[f"compact{n}"] = run_dir
-    # evaluations are cached by these settings (every field but the deadline): a rerun skips them
-    settings = {k: v for k, v in dataclasses.asdict(cfg).items() if k != "deadline"}
+    # evaluations are cached by these settings (every field but the deadline and the skipped
+    # stages): a rerun skips them; the open-loop planning ignores the closed loop's settings
+    settings = {
+        k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("deadline", "skip")
+    }
+    plan_settings = {k: v for k, v in settings.items() if not k.startswith("closed_loop")}
     stages = out / "stages"
-    if tokenizers and time_left("evaluating tokenizers on held-out layouts"):
+    skip = set(cfg.skip)
+    if tokenizers and "tokenizer_eval" not in skip and time_left(
+        "evaluating tokenizers on held-out layouts"
+    ):
         report = cached(
             stages / "tokenizer_eval.json", {**settings, "runs": sorted(tokenizers)},
             lambda: evaluate_tokenizers(
@@ -316,7 +334,9 @@ def run(
                 str(tokenizers[name]), str(train_data), str(run_dir), run_cfg, progress=progress
             )
             world_models[name] = str(run_dir)
-    if world_models and time_left("evaluating world models on held-out layouts"):
+    if world_models and "wm_eval" not in skip and time_left(
+        "evaluating world models on held-out layouts"
+    ):
         report = cached(
             stages / "wm_eval.json", {**settings, "runs": sorted(world_models)},
             lambda: evaluate_world_models(list(world_models.values()), str(eval_data),
@@ -335,20 +355,37 @@ def run(
     for name, run_dir in world_models.items():
         if not time_left(f"planning with the {name} world model"):
             break
-        closed = cfg.closed_loop_on is None or name in cfg.closed_loop_on
         r = cached(
-            stages / f"plan_{name}.json", settings,
-            lambda run_dir=run_dir, name=name, closed=closed: evaluate_planning(
+            stages / f"plan_{name}.json", plan_settings,
+            lambda run_dir=run_dir, name=name: evaluate_planning(
                 run_dir, str(eval_data), str(out / f"plan_{name}"), config=agent_config,
-                pairs=cfg.pairs, closed_loop_episodes=cfg.closed_loop_episodes if closed else 0,
-                closed_loop_steps=cfg.closed_loop_steps, latency_repeats=cfg.latency_repeats,
-                seed=cfg.seed,
+                pairs=cfg.pairs, latency_repeats=cfg.latency_repeats, seed=cfg.seed,
             ),
         )  # fmt: skip
         rows.append({"tokenizer": name, **{k: v for k, v in r.items() if "per_pair" not in k}})
         log(f"   {name}: ATE {r['ate']:.3f} m, RPE {r['rpe']:.3f} m, plan "
             f"{r['plan_latency']['median_s'] * 1e3:.1f} ms")  # fmt: skip
         # after every row, so a run stopped later (deadline, kill) still leaves its table
+        _write_table(out, rows, cfg)
+    # closed loop after every open-loop row: its compile and episodes are the longest stage
+    for row in rows:
+        name = row["tokenizer"]
+        wanted = cfg.closed_loop_on is None or name in cfg.closed_loop_on
+        if not (wanted and cfg.closed_loop_episodes):
+            continue
+        if not time_left(f"closed loop with the {name} world model"):
+            break
+        row["closed_loop"] = cached(
+            stages / f"closed_loop_{name}.json", settings,
+            lambda name=name: evaluate_closed_loop(
+                Agent.from_run(world_models[name], agent_config),
+                episodes=cfg.closed_loop_episodes, steps=cfg.closed_loop_steps,
+                seed=cfg.seed,
+            ),
+        )  # fmt: skip
+        cl = row["closed_loop"]
+        log(f"   {name}: closed-loop success {cl['success_rate']:.2f} over {cl['episodes']} "
+            f"episodes")  # fmt: skip
         _write_table(out, rows, cfg)
     table = format_table(rows) if rows else ""
     seconds = time.monotonic() - t0
@@ -379,6 +416,8 @@ def add_arguments(p: argparse.ArgumentParser, default_preset: str = "small") -> 
     p.add_argument("--tokens", type=int, nargs="+", default=None)
     p.add_argument("--wm-on", nargs="+", default=None, help="tokenizers to train WMs on")
     p.add_argument("--closed-loop-on", nargs="+", default=None)
+    p.add_argument("--skip", nargs="+", default=None, choices=SKIPPABLE,
+                   help="evaluation stages not to run")  # fmt: skip
     p.add_argument("--deadline", type=float, default=None, help="seconds; skip later stages")
     p.add_argument("--no-progress", action="store_true")
 
