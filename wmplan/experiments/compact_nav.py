@@ -296,14 +296,14 @@ def run(
             tokenizers[f"compact{n}"] = run_dir
     # evaluations are cached by these settings (every field but the deadline and the skipped
     # stages): a rerun skips them; the open-loop planning ignores the closed loop's settings
-    settings = {
-        k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("deadline", "skip")
-    }
+    settings = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("deadline", "skip")}
     plan_settings = {k: v for k, v in settings.items() if not k.startswith("closed_loop")}
     stages = out / "stages"
     skip = set(cfg.skip)
-    if tokenizers and "tokenizer_eval" not in skip and time_left(
-        "evaluating tokenizers on held-out layouts"
+    if (
+        tokenizers
+        and "tokenizer_eval" not in skip
+        and time_left("evaluating tokenizers on held-out layouts")
     ):
         report = cached(
             stages / "tokenizer_eval.json", {**settings, "runs": sorted(tokenizers)},
@@ -334,8 +334,10 @@ def run(
                 str(tokenizers[name]), str(train_data), str(run_dir), run_cfg, progress=progress
             )
             world_models[name] = str(run_dir)
-    if world_models and "wm_eval" not in skip and time_left(
-        "evaluating world models on held-out layouts"
+    if (
+        world_models
+        and "wm_eval" not in skip
+        and time_left("evaluating world models on held-out layouts")
     ):
         report = cached(
             stages / "wm_eval.json", {**settings, "runs": sorted(world_models)},
