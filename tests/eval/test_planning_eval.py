@@ -12,8 +12,9 @@ from PIL import Image
 from tests.data.test_tokens import tiny_world
 from tests.train.test_world_model_training import trained_run
 from wmplan.eval.metrics import ate, rpe
-from wmplan.eval.planning import evaluate_planning, relative_poses
-from wmplan.planning.agent import AgentConfig
+from wmplan.data.format import Dataset
+from wmplan.eval.planning import _pairs, evaluate_planning, relative_poses
+from wmplan.planning.agent import Agent, AgentConfig
 
 
 def test_relative_poses_puts_the_start_at_the_origin_facing_x():
@@ -34,11 +35,13 @@ def planned(tmp_path_factory):
     report = evaluate_planning(
         str(run), world.heldout, str(out), config=config, pairs=8, latency_repeats=2
     )
-    return report, out
+    tau = Agent.from_run(str(run), config).world_model.context
+    truth = relative_poses(_pairs(Dataset(world.heldout), tau, 4, 8, 0)["pose"][:, tau - 1 :])
+    return report, out, truth
 
 
 def test_report_is_consistent_and_written(planned):
-    report, out = planned
+    report, out, truth = planned
     on_disk = json.loads((out / "planning.json").read_text())
     assert on_disk == report
     n = report["pairs"]
@@ -48,6 +51,12 @@ def test_report_is_consistent_and_written(planned):
     assert report["plan_latency"]["median_s"] > 0
     assert report["config"]["horizon"] == 4 and report["config"]["population"] == 6
     assert report["closed_loop"] is None
+    # the stand-still reference: the RMS distance of the same pairs' true poses from the start
+    assert len(truth) == n
+    still = np.sqrt(np.mean(np.sum(truth[..., :2] ** 2, -1), -1))
+    assert report["ate_stand_still"] == pytest.approx(float(np.mean(still)), rel=1e-5)
+    steps = np.sqrt(np.mean(np.sum(np.diff(truth[..., :2], axis=-2) ** 2, -1), -1))
+    assert report["rpe_stand_still"] == pytest.approx(float(np.mean(steps)), rel=1e-5)
     for name in ("trajectories.png", "candidates.png"):
         assert Image.open(out / name).size[0] > 0
 

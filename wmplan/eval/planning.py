@@ -239,8 +239,9 @@ def evaluate_planning(
       seed: picks windows, planning keys and episodes.
 
     Returns:
-      {"ate", "rpe" (means, metres), "ate_per_pair", "rpe_per_pair", "plan_latency",
-      "closed_loop" (or None), "config"}.
+      {"ate", "rpe" (means, metres), "ate_stand_still", "rpe_stand_still" (the same pairs'
+      errors of staying at the start pose: the baseline a plan has to beat), "ate_per_pair",
+      "rpe_per_pair", "plan_latency", "closed_loop" (or None), "config"}.
     """
     agent = Agent.from_run(wm_run, config)
     ds = Dataset(data)
@@ -248,12 +249,16 @@ def evaluate_planning(
     latency = plan_latency(
         agent, result["start_obs"][0], result["goal_obs"][0], repeats=latency_repeats
     )
+    still = np.zeros_like(result["truth"])
     report: dict[str, Any] = {
         "run": str(wm_run),
         "device": jax.devices()[0].device_kind,
         "pairs": int(len(result["ate"])),
         "ate": float(np.mean(result["ate"])),
         "rpe": float(np.mean(result["rpe"])),
+        # the reference a planner has to beat: standing still at the start pose
+        "ate_stand_still": float(np.mean(ate(still, result["truth"]))),
+        "rpe_stand_still": float(np.mean(rpe(still, result["truth"]))),
         "ate_per_pair": [float(x) for x in result["ate"]],
         "rpe_per_pair": [float(x) for x in result["rpe"]],
         "all_nonfinite_pairs": int(np.sum(result["all_nonfinite"])),

@@ -208,18 +208,20 @@ def world_model_overrides(config: NavExperiment, num_tokens: int) -> tuple:
 def format_table(rows: list[dict[str, Any]]) -> str:
     """Markdown table like CompACT Tab. 4 from `run`'s rows."""
     lines = [
-        "| tokenizer | tokens/frame | ATE (m) | RPE (m) | closed-loop success | steps to "
-        "success | plan latency (ms) |",
-        "|---|---:|---:|---:|---:|---:|---:|",
+        "| tokenizer | tokens/frame | ATE (m) | RPE (m) | ATE / RPE standing still (m) | "
+        "closed-loop success | steps to success | plan latency (ms) |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         cl = r.get("closed_loop")
         success = f"{cl['success_rate']:.2f} ({cl['episodes']})" if cl else "—"
         steps = cl.get("mean_steps_to_success") if cl else None
         steps = f"{steps:.1f}" if steps is not None else "—"
+        still = r.get("ate_stand_still")
+        still = f"{still:.3f} / {r['rpe_stand_still']:.3f}" if still is not None else "—"
         lines.append(
             f"| {r['tokenizer']} | {r['num_tokens']} | {r['ate']:.3f} | {r['rpe']:.3f} | "
-            f"{success} | {steps} | {r['plan_latency']['median_s'] * 1e3:.1f} |"
+            f"{still} | {success} | {steps} | {r['plan_latency']['median_s'] * 1e3:.1f} |"
         )
     return "\n".join(lines)
 
