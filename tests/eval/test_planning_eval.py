@@ -11,8 +11,8 @@ from PIL import Image
 
 from tests.data.test_tokens import tiny_world
 from tests.train.test_world_model_training import trained_run
-from wmplan.eval.metrics import ate, rpe
 from wmplan.data.format import Dataset
+from wmplan.eval.metrics import ate, rpe
 from wmplan.eval.planning import _pairs, evaluate_planning, relative_poses
 from wmplan.planning.agent import Agent, AgentConfig
 

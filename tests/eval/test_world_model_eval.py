@@ -31,15 +31,23 @@ def evaluated(tmp_path_factory):
     return world, runs, out, report
 
 
-def _recon_psnr(world) -> np.ndarray:
-    """f32 [E, T]: PSNR of the tokenizer's reconstruction of every held-out frame."""
+def _heldout(world) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Every held-out frame's tokens i32 [E, T, N], image and tokenizer reconstruction u8
+    [E, T, S, S, 3]."""
     tok, params = load_tokenizer(world.tokenizer)
     tokens = encode_dataset(world.heldout, world.tokenizer, progress=False, tokenizer=(tok, params))
     z = np.stack([ep["obs"][TOKENS_KEY] for ep in tokens.iter_episodes()])  # [E, T, N]
     images = np.stack([ep["obs"]["image"] for ep in fmt.Dataset(world.heldout).iter_episodes()])
     e, t = z.shape[:2]
     recon = jax.jit(tok.decode)(params, z.reshape(e * t, -1), jax.random.key(0))
-    return np.asarray(psnr(recon, images.reshape(e * t, *images.shape[2:]))).reshape(e, t)
+    return z, images, np.asarray(recon).reshape(images.shape)
+
+
+def _psnr(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """PSNR over the last three axes of two u8 image arrays [..., S, S, 3]."""
+    lead = a.shape[:-3]
+    flat = lambda x: x.reshape(-1, *x.shape[-3:])
+    return np.asarray(psnr(flat(a), flat(b))).reshape(lead)
 
 
 def test_report_contents_and_ranges(evaluated):
@@ -55,7 +63,8 @@ def test_report_contents_and_ranges(evaluated):
     # one start per 8-frame episode; manip 2 + 3 frames, 4 starts per episode
     assert (nav["horizon"], nav["windows"]) == (_HORIZON, HELDOUT_EPISODES * 1)
     assert (manip["horizon"], manip["windows"]) == (3, HELDOUT_EPISODES * 4)
-    recon = _recon_psnr(world)
+    z, images, recon = _heldout(world)
+    recon_psnr = _psnr(recon, images)  # [E, T]
     for m, tau in ((nav, 4), (manip, 2)):
         h = m["horizon"]
         assert (m["num_tokens"], m["vocab_size"], m["tokenizer"]) == (64, 1000, world.tokenizer)
@@ -68,8 +77,18 @@ def test_report_contents_and_ranges(evaluated):
         assert all(np.isfinite(p) and 0.0 < p < 100.0 for p in m["rollout_psnr"])
         # The ceiling by hand: frame tau + i of every window start s, averaged over windows.
         starts = range(FRAMES - (tau + h) + 1)
-        want = [np.mean([recon[:, s + tau + i] for s in starts]) for i in range(h)]
+        want = [np.mean([recon_psnr[:, s + tau + i] for s in starts]) for i in range(h)]
         np.testing.assert_allclose(m["tokenizer_psnr"], want, rtol=1e-4)
+        # The copy-the-last-frame reference by hand: frame s + tau - 1 for every future frame.
+        last = tau - 1
+        acc = [np.mean([z[:, s + last] == z[:, s + tau + i] for s in starts]) for i in range(h)]
+        np.testing.assert_allclose(m["copy_last_token_accuracy"], acc, rtol=1e-6)
+        copy = [
+            np.mean([_psnr(recon[:, s + last], images[:, s + tau + i]) for s in starts])
+            for i in range(h)
+        ]
+        np.testing.assert_allclose(m["copy_last_psnr"], copy, rtol=1e-4)
+        assert all(np.isfinite(d) and d >= 0 for d in m["copy_last_code_distance"])
 
 
 def test_rollout_strip(evaluated, tmp_path):

@@ -10,6 +10,9 @@ held-out windows for every run (τ context frames + H future frames with their a
   predictions feed back), decode each predicted frame with the tokenizer and compute PSNR
   against the true frame per horizon step, next to the tokenizer's own reconstruction PSNR of
   the true frames (the ceiling a perfect world model would reach);
+* the reference to beat: "copy the last context frame" for every future frame (its token
+  accuracy, code distance and decoded PSNR per horizon step; consecutive frames are alike,
+  so a world model that has not learned the dynamics scores below it);
 * writes `world_model_eval.json` and `rollouts.png` (per run: true frames | tokenizer
   reconstruction | predicted rollout, for a few windows).
 """
@@ -91,14 +94,26 @@ def evaluate_run(
     acc_h = jnp.mean(pred == future, axis=(0, 2))  # f32 [H]
     dist_h = jnp.mean(tok.fsq.distance(pred, future), axis=0)  # f32 [H]
 
+    # the reference a world model has to beat: every future frame = the last context frame
+    last = z[:, tau - 1]  # i32 [B, N]
+    copy_acc_h = jnp.mean(last[:, None] == future, axis=(0, 2))  # f32 [H]
+    copy_dist_h = jnp.mean(
+        tok.fsq.distance(jnp.broadcast_to(last[:, None], future.shape), future), 0
+    )
+
     flat_pred = pred.reshape(b * horizon, n)
     flat_true = future.reshape(b * horizon, n)
-    # one decode call (one compile) for predicted and true tokens: [2 B H, N]
-    decoded = _decode(tok, tok_params, jnp.concatenate([flat_pred, flat_true]), k_dec, decode_steps)
-    dec_pred, dec_true = decoded[: b * horizon], decoded[b * horizon :]
+    # one decode call (one compile) for predicted, true and last-context tokens: [(2 H + 1) B, N]
+    decoded = _decode(
+        tok, tok_params, jnp.concatenate([flat_pred, flat_true, last]), k_dec, decode_steps
+    )
+    dec_pred, dec_true = decoded[: b * horizon], decoded[b * horizon : 2 * b * horizon]
+    dec_last = decoded[2 * b * horizon :]  # u8 [B, h, w, 3]
     gt = images[:, tau:].reshape(b * horizon, *images.shape[2:])
     psnr_pred = np.asarray(psnr(dec_pred, gt)).reshape(b, horizon).mean(0)
     psnr_recon = np.asarray(psnr(dec_true, gt)).reshape(b, horizon).mean(0)
+    copies = np.repeat(dec_last[:, None], horizon, axis=1).reshape(dec_pred.shape)
+    psnr_copy = np.asarray(psnr(copies, gt)).reshape(b, horizon).mean(0)
     metrics = {
         "run": str(run_dir),
         "kind": config["world_model"]["kind"],
@@ -113,6 +128,9 @@ def evaluate_run(
         "rollout_code_distance": [float(x) for x in dist_h],
         "rollout_psnr": [float(x) for x in psnr_pred],
         "tokenizer_psnr": [float(x) for x in psnr_recon],
+        "copy_last_token_accuracy": [float(x) for x in copy_acc_h],
+        "copy_last_code_distance": [float(x) for x in copy_dist_h],
+        "copy_last_psnr": [float(x) for x in psnr_copy],
     }
     shape = (b, horizon, *images.shape[2:])
     pictures = {

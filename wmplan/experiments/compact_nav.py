@@ -347,10 +347,14 @@ def run(
                                           str(out / "wm_eval")),
         )  # fmt: skip
         for name, m in zip(world_models, report["results"], strict=True):
-            psnr = m["rollout_psnr"]
+            psnr, copy = m["rollout_psnr"], m.get("copy_last_psnr")  # (older caches: none)
             log(f"   {name:10s} next-frame token accuracy {m['one_step_token_accuracy']:.3f}, "
                 f"rollout PSNR {psnr[0]:.2f} dB (step 1) .. {psnr[-1]:.2f} dB (step "
                 f"{len(psnr)})")  # fmt: skip
+            if copy:
+                log(f"   {'':10s} copying the last frame instead: accuracy "
+                    f"{m['copy_last_token_accuracy'][0]:.3f}, PSNR {copy[0]:.2f} .. "
+                    f"{copy[-1]:.2f} dB")  # fmt: skip
 
     agent_config = AgentConfig(
         population=cfg.population, elites=min(5, cfg.population), rollouts=cfg.rollouts
