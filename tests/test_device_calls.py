@@ -91,3 +91,33 @@ def test_command_parses(script, argv, monkeypatch):
         run(args)
     if run is compact_nav.main:
         compact_nav.config_from_args(parsed.value.namespace).validate()
+
+
+def test_cache_pack_keeps_the_largest_entries_within_the_budget(tmp_path):
+    import tarfile
+
+    from benchmarks.device_calls import cache_pack
+
+    cache = tmp_path / "jaxcache"
+    cache.mkdir()
+    for name, size in (("big", 6000), ("mid", 3000), ("small", 1500), ("tiny", 100)):
+        (cache / f"jit_{name}-cache").write_bytes(b"x" * size)
+        (cache / f"jit_{name}-atime").write_bytes(b"t" * 8)
+    out = tmp_path / "jaxcache_1.tgz"
+    # 8,000 bytes: big (6,000) fits, mid (3,000) would not, small and tiny fill in after it
+    names = cache_pack.pack(str(cache), str(out), max_mb=8000 / 2**20)
+    assert names == ["jit_big-cache", "jit_big-atime", "jit_small-cache", "jit_small-atime",
+                     "jit_tiny-cache", "jit_tiny-atime"]  # fmt: skip
+    with tarfile.open(out) as tar:
+        assert sorted(tar.getnames()) == sorted(names)
+        assert tar.extractfile("jit_big-cache").read() == b"x" * 6000
+    assert not list(tmp_path.glob("*.tmp"))
+    # no cache folder, or nothing in it: no tarball
+    assert cache_pack.pack(str(tmp_path / "none"), str(tmp_path / "none.tgz")) == []
+    assert not (tmp_path / "none.tgz").exists()
+
+
+def test_env_sh_packs_the_cache_at_exit():
+    env = (CALLS / "env.sh").read_text()
+    assert "trap " in env and "cache_pack.py /tmp/jaxcache" in env
+    assert "jaxcache.tgz" in env  # and unpacks a carried one

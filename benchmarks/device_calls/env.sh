@@ -7,6 +7,14 @@ export PYTHONPATH=/tmp/site:/tmp/src PYTHONUNBUFFERED=1 JAX_PLATFORMS=cuda TQDM_
 # JAX's persistent compilation cache, outside the re-extracted tree: a later call on the same
 # warm machine skips every compile it has seen (CompACT-16's training step took 86-93 s).
 export JAX_COMPILATION_CACHE_DIR=/tmp/jaxcache
+# ... and across sessions: a fresh machine unpacks the entries an earlier call packed
+# (`.whl/jaxcache.tgz`: copy there the newest `jaxcache_N.tgz` a call returned; same code,
+# GPU kind and jax or it is only a miss), and every call packs the largest entries at its
+# exit (cache_pack.py; not when the device kills the call at its limit).
+mkdir -p /tmp/jaxcache
+[ -f "$ROOT/.whl/jaxcache.tgz" ] && tar xzf "$ROOT/.whl/jaxcache.tgz" -C /tmp/jaxcache && \
+    echo "jaxcache: $(ls /tmp/jaxcache | grep -c -- '-cache$') entries unpacked"
+trap 'python3 /tmp/src/benchmarks/device_calls/cache_pack.py /tmp/jaxcache "$OUT/jaxcache_$CALL.tgz" || true' EXIT
 B="python3 -m wmplan.cli bench"
 nvidia-smi --query-gpu=name,memory.total --format=csv > $OUT/gpu_$CALL.txt 2>&1
 cd /tmp/src
