@@ -135,3 +135,9 @@ def test_flags_override_the_preset():
     assert cfg.wm_steps == 7 and cfg.tokens == (16,) and cfg.preset == "small"
     assert cfg.skip == ("wm_eval",)
     assert cfg.pairs == compact_nav.PRESETS["quickstart"].pairs
+    assert cfg.compact_overrides == ()
+    args = p.parse_args(["--compact-set", "features=target", "usage_weight=0.2"])
+    cfg = compact_nav.config_from_args(args)
+    assert cfg.compact_overrides == (("features", "target"), ("usage_weight", 0.2))
+    with pytest.raises(ValueError, match="--compact-set expects KEY=VALUE items; got 'target'"):
+        compact_nav.config_from_args(p.parse_args(["--compact-set", "target"]))

@@ -315,3 +315,39 @@ def test_attention_implementation_reaches_resampler_and_decoder():
     if jax.default_backend() == "cpu":
         with pytest.raises(RuntimeError, match="cuDNN"):
             jax.eval_shape(cudnn.init, jax.random.key(0), images)
+
+
+def test_target_features_read_the_target_code_grid(setup):
+    """features="target": no ViT; E_compact is the resampler over the frozen target tokenizer's
+    codes of the image (+ a position embedding), the same from images (encode) as from cached
+    target tokens (loss); the target params get no gradient and stay untrained."""
+    _, base_params, images = setup
+    tok = registry.make_tokenizer("compact", "tiny", **_OVERRIDES, features="target")
+    params = _jit(tok.init)(_key(1), images, target_params=base_params["target"])
+    enc = params["compact"]["encoder"]
+    assert set(enc) == {"resampler"}  # no backbone
+    assert enc["resampler"]["pos_embed"].shape == (_GRID * _GRID, tok.config.resampler_dim)
+    enc = jax.tree.map(np.asarray, _perturb(enc, 5, scale=0.1))
+    params = {**params, "compact": {**params["compact"], "encoder": enc}}
+    tokens = _jit(tok.encode)(params, images)
+    # By hand: the target's codes of the images, through the resampler, FSQ.
+    codes_t = tok.target.codes(tok.target.encode(params["target"], images))  # [B, M, D_t]
+    latents = tok.encoder.resampler.apply({"params": enc["resampler"]}, codes_t)
+    np.testing.assert_array_equal(tokens, tok.fsq.codes_to_indices(tok.fsq.quantize(latents)))
+    # The position embedding matters: permuting the grid changes the tokens' latents.
+    shuffled = tok.encoder.resampler.apply({"params": enc["resampler"]}, codes_t[:, ::-1])
+    assert float(jnp.abs(shuffled - latents).max()) > 1e-3
+    targets = tok.target_tokens(params, images)
+    key = _key(3)
+    loss_cached, _ = _jit(tok.loss)(params, {"image": images, "target_tokens": targets}, key)
+    loss_here, _ = _jit(tok.loss)(params, {"image": images}, key)
+    np.testing.assert_allclose(loss_cached, loss_here, rtol=1e-6)
+    grads = _jit(jax.grad(lambda p: tok.loss(p, {"image": images}, key)[0]))(params)
+    assert all(float(jnp.abs(g).max()) == 0.0 for g in jax.tree.leaves(grads["target"]))
+    assert float(jnp.abs(grads["compact"]["encoder"]["resampler"]["pos_embed"]).max()) > 0.0
+    assert not any(jax.tree.leaves(tok.trainable_mask(params)["target"]))
+    assert all(jax.tree.leaves(tok.trainable_mask(params)["compact"]))
+    with pytest.raises(ValueError, match="features must be one of"):
+        registry.make_tokenizer("compact", "tiny", features="dino")
+    with pytest.raises(ValueError, match="backbone_path loads ViT weights"):
+        registry.make_tokenizer("compact", "tiny", features="target", backbone_path="vit.npz")

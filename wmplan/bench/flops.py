@@ -179,9 +179,15 @@ def vit(cfg: Any, batch: int = 1) -> float:
 
 
 def compact_encode(cfg: Any, batch: int = 1) -> float:
-    """CompACT's encoder (`CompactConfig`): ViT + latent resampler, `batch` images."""
-    n, p, c = cfg.num_tokens, cfg.encoder.num_patches, cfg.encoder.dim
-    total = vit(cfg.encoder)
+    """CompACT's encoder (`CompactConfig`): ViT + latent resampler, `batch` images (with
+    features "target": the resampler over the target code grid, no ViT; the target encoder
+    that produced the codes is not counted)."""
+    if cfg.features == "vit":
+        n, p, c = cfg.num_tokens, cfg.encoder.num_patches, cfg.encoder.dim
+        total = vit(cfg.encoder)
+    else:
+        n, p, c = cfg.num_tokens, cfg.target.grid**2, len(cfg.target.levels)
+        total = 0.0
     cr, fr = cfg.resampler_dim, cfg.resampler_mlp_dim
     total += _dense(p, c, cr)  # input projection of the patch features
     block = _transformer(n, cr, fr)  # self-attention among the queries + MLP

@@ -66,7 +66,7 @@ def _loss_and_batch(what: str, tok, wm, batch: int, rng: np.random.Generator):
         cfg = tok.config
         m = tok.num_target_tokens
         targets = jnp.asarray(rng.integers(0, tok.target.vocab_size, (batch, m)), jnp.int32)
-        backbone = flops_lib.vit(cfg.encoder, batch)
+        backbone = flops_lib.vit(cfg.encoder, batch) if cfg.features == "vit" else 0.0
         rest = flops_lib.compact_encode(cfg, batch) - backbone
         rest += flops_lib.compact_decoder_pass(cfg, batch)
         train = (1 if cfg.encoder.frozen else 3) * backbone + 3 * rest

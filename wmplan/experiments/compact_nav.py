@@ -37,6 +37,7 @@ would accept. The cap is stored in the world-model run's config.
 from __future__ import annotations
 
 import argparse
+import ast
 import dataclasses
 import json
 import pathlib
@@ -62,6 +63,8 @@ class NavExperiment:
         all trained tokenizers).
       wm_overrides: world-model config overrides ((field, value), ...), e.g.
         (("head", "factorized"),) for the per-FSQ-channel head.
+      compact_overrides: CompACT tokenizer config overrides, e.g. (("features", "target"),)
+        for a resampler over the target tokenizer's codes instead of a ViT.
       batch_size, lr, seed: shared training settings.
       max_wm_decode_steps: cap on a world model's unmasking steps per frame (None: no cap).
       pairs: start/goal pairs of the NWM protocol.
@@ -87,6 +90,7 @@ class NavExperiment:
     tokens: tuple[int, ...] = (16, 8)
     wm_on: tuple[str, ...] | None = None
     wm_overrides: tuple = ()
+    compact_overrides: tuple = ()
     batch_size: int = 64
     lr: float = 3e-4
     seed: int = 0
@@ -291,7 +295,8 @@ def run(
         if "target" in tokenizers and time_left(f"training CompACT with {n} tokens"):
             run_dir = out / f"compact{n}"
             run_cfg = TokenizerRun(
-                kind="compact", steps=cfg.tok_steps, overrides=(("num_tokens", n),),
+                kind="compact", steps=cfg.tok_steps,
+                overrides=(*cfg.compact_overrides, ("num_tokens", n)),
                 target_run=str(target_dir), **common,
             )  # fmt: skip
             train_tokenizer(str(train_data), str(run_dir), run_cfg, progress=progress)
@@ -424,6 +429,8 @@ def add_arguments(p: argparse.ArgumentParser, default_preset: str = "small") -> 
     p.add_argument("--tokens", type=int, nargs="+", default=None)
     p.add_argument("--wm-on", nargs="+", default=None, help="tokenizers to train WMs on")
     p.add_argument("--closed-loop-on", nargs="+", default=None)
+    p.add_argument("--compact-set", nargs="+", default=None, metavar="KEY=VALUE",
+                   help="CompACT tokenizer config overrides, e.g. features=target")  # fmt: skip
     p.add_argument("--skip", nargs="+", default=None, choices=SKIPPABLE,
                    help="evaluation stages not to run")  # fmt: skip
     p.add_argument("--deadline", type=float, default=None, help="seconds; skip later stages")
@@ -435,11 +442,29 @@ def config_from_args(args: argparse.Namespace) -> NavExperiment:
     cfg = PRESETS[args.preset]
     changes = {}
     for f in dataclasses.fields(NavExperiment):
-        flag = "model_preset" if f.name == "preset" else f.name
+        flag = {"preset": "model_preset", "compact_overrides": "compact_set"}.get(f.name, f.name)
         value = getattr(args, flag, None)
+        if f.name == "compact_overrides" and value is not None:
+            value = _key_values(value, "--compact-set")
         if value is not None:
             changes[f.name] = tuple(value) if isinstance(value, list) else value
     return dataclasses.replace(cfg, **changes)
+
+
+def _key_values(items: list[str], flag: str) -> tuple[tuple[str, Any], ...]:
+    """["features=target", "usage_weight=0.2"] -> (("features", "target"), ("usage_weight",
+    0.2)): values are Python literals where they parse as one, else strings."""
+    pairs = []
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"{flag} expects KEY=VALUE items; got {item!r}")
+        try:
+            value = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            value = text
+        pairs.append((key, value))
+    return tuple(pairs)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -6,6 +6,8 @@ Tab. 3/4, supplementary Fig. 2).
               decoder blocks (self-attention among queries, cross-attention to the patch
               features, MLP), projection to D = len(levels) = 6 channels -> FSQ
               (8, 8, 8, 5, 5, 5) -> tokens i32 [B, N] (N = 8 or 16).
+              With ``features="target"`` the resampler reads the frozen target tokenizer's
+              code grid f32 [B, M, D_t] (+ a learned position embedding) instead of a ViT.
   D_compact:  a masked generative MM-DiT (Esser et al. 2024, SD3; `nn.MMDiTBlock`) with two
               streams: the compact tokens z (FSQ codes through a linear embedding + position
               embedding) and the masked target tokens z^psi (embedding over the target vocab
@@ -79,8 +81,9 @@ class CompactTokenizer:
         self.target = TargetTokenizer(config.target)
         self.fsq = FSQ(config.levels)
         dtype = jnp.dtype(config.dtype)
+        on_codes = config.features == "target"
         self.encoder = CompactEncoder(
-            backbone=vit_from_config(config.encoder),
+            backbone=None if on_codes else vit_from_config(config.encoder),
             resampler=LatentResampler(
                 num_tokens=config.num_tokens,
                 dim=config.resampler_dim,
@@ -90,6 +93,7 @@ class CompactTokenizer:
                 num_channels=self.fsq.num_channels,
                 dtype=dtype,
                 attention=config.attention,
+                num_positions=self.target.num_tokens if on_codes else 0,
             ),
         )
         self.decoder = CompactDecoder(
@@ -151,7 +155,9 @@ class CompactTokenizer:
         """
         images = target_lib.validate_images(sample_images, self.image_size)[:1]
         k_enc, k_dec, k_tgt = jax.random.split(key, 3)
-        enc = self.encoder.init(k_enc, images.astype(jnp.float32) / 255.0)["params"]
+        some_targets = jnp.zeros((1, self.num_target_tokens), jnp.int32)  # shapes only
+        enc_input = self._encoder_input(None, images, some_targets)
+        enc = self.encoder.init(k_enc, enc_input)["params"]
         codes = jnp.zeros((1, self.num_tokens, self.fsq.num_channels), jnp.float32)
         inputs = jnp.full((1, self.num_target_tokens), self.mask_id, jnp.int32)
         dec = self.decoder.init(k_dec, codes, inputs, jnp.zeros((1,), bool))["params"]
@@ -178,7 +184,7 @@ class CompactTokenizer:
         ``optax.masked``: stop_gradient alone would let AdamW's weight decay shrink frozen
         weights.
         """
-        frozen = self.config.encoder.frozen
+        frozen = self.config.features == "vit" and self.config.encoder.frozen
 
         def leaf(path, _):
             keys = [getattr(p, "key", None) for p in path]
@@ -191,11 +197,23 @@ class CompactTokenizer:
         return jax.tree_util.tree_map_with_path(leaf, params)
 
     # -- encode --------------------------------------------------------------------------
+    def _encoder_input(
+        self, params: dict[str, Any] | None, images: jax.Array, targets: jax.Array | None
+    ) -> jax.Array:
+        """What E_compact reads: images f32 [B, H, W, 3] in [0, 1] (features "vit"), or the
+        target tokenizer's codes f32 [B, M, D_t] of `targets` i32 [B, M] (features "target";
+        None: encoded here from `images` with ``params["target"]``)."""
+        if self.config.features == "vit":
+            return images.astype(jnp.float32) / 255.0
+        if targets is None:
+            targets = self.target_tokens(params, images)
+        return self.target.codes(targets)
+
     def encode_codes(self, params: dict[str, Any], images: jax.Array) -> jax.Array:
         """images u8 [B, H, W, 3] -> FSQ codes f32 [B, N, D] (straight-through gradient)."""
         images = target_lib.validate_images(images, self.image_size)
         latents = self.encoder.apply(
-            {"params": params["compact"]["encoder"]}, images.astype(jnp.float32) / 255.0
+            {"params": params["compact"]["encoder"]}, self._encoder_input(params, images, None)
         )
         return self.fsq.quantize(latents)
 
@@ -259,7 +277,7 @@ class CompactTokenizer:
             targets = self.target_tokens(params, images)
         k_ratio, k_mask, k_drop = jax.random.split(key, 3)
         latents = self.encoder.apply(
-            {"params": params["compact"]["encoder"]}, images.astype(jnp.float32) / 255.0
+            {"params": params["compact"]["encoder"]}, self._encoder_input(params, images, targets)
         )  # f32 [B, N, D]
         codes = self.fsq.quantize(latents)
         ratio = maskgit.sample_mask_ratio(k_ratio, (b,), self.config.mask_method)

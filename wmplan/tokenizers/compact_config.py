@@ -18,6 +18,7 @@ from wmplan.world_models import maskgit
 
 PRESETS = ("tiny", "small", "paper")
 _DTYPES = ("float32", "bfloat16")
+FEATURES = ("vit", "target")  # what E_compact's resampler reads (CompactConfig.features)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -27,8 +28,16 @@ class CompactConfig:
     Attributes:
       target: config of the target tokenizer whose tokens D_compact generates; fixes the
         image size, the number of target tokens M and the target vocabulary V.
-      encoder: ViT config (its image_size must equal target.image_size).
-      backbone_path: optional local ``.npz``/``.msgpack`` ViT weights loaded by `init`.
+      features: what the resampler reads. "vit": patch features of the ViT `encoder` (the
+        paper's, with a frozen pretrained DINOv3 there). "target": the frozen target
+        tokenizer's FSQ codes f32 [M, D_t] (its whole code grid, row-major, + a learned
+        position embedding) in place of a ViT: the stage-1 tokenizer stands in for the
+        pretrained backbone that cannot be downloaded here, and its codes hold what D_psi
+        reconstructs from (docs/tokenizers.md).
+      encoder: ViT config (its image_size must equal target.image_size; unused with
+        features "target").
+      backbone_path: optional local ``.npz``/``.msgpack`` ViT weights loaded by `init`
+        (features "vit" only).
       num_tokens: N compact tokens per image (learnable queries of the resampler).
       levels: FSQ levels of the compact tokens (paper: (8, 8, 8, 5, 5, 5)).
       resampler_*: latent resampler depth / width / MLP width / heads (paper 5/768/3072/8).
@@ -52,6 +61,7 @@ class CompactConfig:
     """
 
     target: TargetConfig = dataclasses.field(default_factory=TargetConfig)
+    features: str = "vit"
     encoder: ViTConfig = dataclasses.field(default_factory=ViTConfig)
     backbone_path: str | None = None
     num_tokens: int = 16
@@ -97,6 +107,15 @@ class CompactConfig:
             raise ValueError(
                 f"CompactConfig.encoder.image_size={self.encoder.image_size} must equal "
                 f"target.image_size={self.target.image_size}"
+            )
+        if self.features not in FEATURES:
+            raise ValueError(
+                f"CompactConfig.features must be one of {FEATURES}; got {self.features!r}"
+            )
+        if self.features != "vit" and self.backbone_path is not None:
+            raise ValueError(
+                "CompactConfig.backbone_path loads ViT weights and needs features='vit'; "
+                f"got features={self.features!r}"
             )
         for prefix in ("resampler", "decoder"):
             dim, heads = getattr(self, f"{prefix}_dim"), getattr(self, f"{prefix}_heads")

@@ -24,7 +24,9 @@ class LatentResampler(nn.Module):
     """N learnable queries cross-attending to patch features (DETR / Perceiver decoder).
 
     features [B, P, C_in] -> unbounded latents f32 [B, N, num_channels] (FSQ is applied by the
-    caller, in float32).
+    caller, in float32). `num_positions` > 0 adds a learned position embedding [P, dim] to the
+    projected features (for inputs without one of their own, such as a code grid; P must
+    equal it); 0 (the ViT's patch features, which have one) adds none.
     """
 
     num_tokens: int
@@ -35,10 +37,14 @@ class LatentResampler(nn.Module):
     num_channels: int
     dtype: Any = jnp.float32
     attention: str = "xla"  # `dot_product_attention`'s implementation: "xla" | "cudnn"
+    num_positions: int = 0
 
     @nn.compact
     def __call__(self, features: jax.Array) -> jax.Array:
         memory = nn.Dense(self.dim, dtype=self.dtype, name="input_proj")(features)
+        if self.num_positions:
+            pos = self.param("pos_embed", _init, (self.num_positions, self.dim), jnp.float32)
+            memory = memory + pos.astype(self.dtype)  # [B, P, dim]
         queries = self.param("queries", _init, (self.num_tokens, self.dim), jnp.float32)
         x = jnp.broadcast_to(queries.astype(self.dtype), (features.shape[0], *queries.shape))
         for i in range(self.depth):
@@ -56,13 +62,16 @@ class LatentResampler(nn.Module):
 
 
 class CompactEncoder(nn.Module):
-    """E_compact: images f32 [B, H, W, 3] in [0, 1] -> unbounded latents f32 [B, N, D]."""
+    """E_compact: images f32 [B, H, W, 3] in [0, 1] (through the ViT `backbone`) or, with
+    backbone None, features f32 [B, P, C] (the target tokenizer's codes) -> unbounded latents
+    f32 [B, N, D]."""
 
-    backbone: ViT
+    backbone: ViT | None
     resampler: LatentResampler
 
-    def __call__(self, images01: jax.Array) -> jax.Array:
-        return self.resampler(self.backbone(images01))
+    def __call__(self, inputs: jax.Array) -> jax.Array:
+        features = inputs if self.backbone is None else self.backbone(inputs)
+        return self.resampler(features)
 
 
 class CompactDecoder(nn.Module):
