@@ -25,6 +25,8 @@ _CONFIGS = {
     "factorized": nav.preset(
         "tiny", num_tokens=_N, levels=(4, 2, 2), vocab_size=_V, head="factorized"
     ),
+    # The last history frame's tokens added to the future's input (through the cache too).
+    "hint": nav.preset("tiny", num_tokens=_N, levels=(4, 4), vocab_size=_V, last_frame_hint=True),
 }
 
 # Test-only compile-speed knob: XLA's backend optimisations cost more compile time than these
@@ -126,6 +128,7 @@ def test_presets_and_config_validation():
         (dict(temperature=-1.0), "NavConfig.temperature"),
         (dict(attention="flash"), "NavConfig.attention"),
         (dict(attention="cudnn"), 'attention="cudnn" needs dtype="bfloat16"'),
+        (dict(last_frame_hint="yes"), "NavConfig.last_frame_hint must be a bool"),
     ]
     for overrides, match in bad:
         with pytest.raises(ValueError, match=match):
@@ -198,6 +201,34 @@ def test_cached_logits_match_uncached_and_broadcast(model):
     np.testing.assert_allclose(cached, uncached, rtol=1e-5, atol=1e-4)
     np.testing.assert_allclose(cached1, uncached[:_M], rtol=1e-5, atol=1e-4)
     assert np.ptp(np.asarray(uncached)) > 1e-2  # not a constant output
+
+
+def test_last_frame_hint_starts_inert_and_reads_the_last_frame(full):
+    """The hint projection is zero-initialised: a hint model computes what the same weights
+    without it compute. Once it is non-zero, the logits depend on the last history frame
+    through it (with the cache broadcast over candidates checked by the test above)."""
+    hint_wm, params, perturbed, forward, _ = _built("hint")
+    assert set(params) - set(full[1]) == {"hint_proj"}
+    assert not np.any(np.asarray(params["hint_proj"]["kernel"]))
+    history, action, tokens, history_mask = _inputs(4)
+    args = (history, action, tokens, history_mask, np.ones(_B * _M))
+    inert = {**perturbed, "hint_proj": jax.tree.map(np.zeros_like, perturbed["hint_proj"])}
+    without = {k: v for k, v in inert.items() if k != "hint_proj"}
+    np.testing.assert_allclose(forward(inert, *args)[0], full[3](without, *args)[0], atol=1e-6)
+    hinted = forward(perturbed, *args)[0]
+    assert float(jnp.abs(hinted - forward(inert, *args)[0]).max()) > 1e-2
+    # Only the last frame feeds the hint: with cross-attention silenced (zero output
+    # projections), changing an older frame leaves the logits alone, the last frame does not.
+    silent = jax.tree_util.tree_map_with_path(
+        lambda path, x: np.zeros_like(x) if "cross_out" in jax.tree_util.keystr(path) else x,
+        perturbed,
+    )
+    older, last = history.copy(), history.copy()
+    older[:, 0] = (older[:, 0] + 1) % _V
+    last[:, -1] = (last[:, -1] + 1) % _V
+    base = forward(silent, *args)[0]
+    np.testing.assert_allclose(forward(silent, older, *args[1:])[0], base, atol=1e-6)
+    assert float(jnp.abs(forward(silent, last, *args[1:])[0] - base).max()) > 1e-2
 
 
 @pytest.mark.parametrize("dtype, tol", [(jnp.float32, 1e-5), (jnp.bfloat16, 2e-2)])

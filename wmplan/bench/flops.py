@@ -104,9 +104,11 @@ def nav_condition(cfg: Any, batch: int = 1) -> dict[str, float]:
 
 
 def nav_history(cfg: Any, batch: int = 1) -> float:
-    """FLOPs of the history keys/values (`history_cache`) of `batch` windows."""
+    """FLOPs of the history keys/values (`history_cache`) of `batch` windows (and of the
+    last frame's hint projection with `last_frame_hint`)."""
     s = cfg.context * cfg.num_tokens
-    return batch * cfg.depth * _dense(s, cfg.dim, 2 * cfg.dim)
+    hint = _dense(cfg.num_tokens, cfg.dim, cfg.dim) if cfg.last_frame_hint else 0.0
+    return batch * (cfg.depth * _dense(s, cfg.dim, 2 * cfg.dim) + hint)
 
 
 def nav_frame(cfg: Any, batch: int = 1) -> float:

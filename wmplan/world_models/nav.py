@@ -111,6 +111,7 @@ class NavWorldModel:
             mlp_dim=config.mlp_dim,
             dtype=jnp.dtype(config.dtype),
             attention=config.attention,
+            last_frame_hint=config.last_frame_hint,
         )
 
     # -- static facts ------------------------------------------------------------------------
@@ -221,8 +222,8 @@ class NavWorldModel:
         history_mask = self._history_mask(history_mask, history.shape)
         if history_mask is not None:
             history = maskgit.apply_mask(history, history_mask, self.mask_id)
-        k, v = self.net.apply({"params": params}, history, method=NavCDiT.history_kv)
-        return HistoryCache(k=k, v=v)
+        k, v, hint = self.net.apply({"params": params}, history, method=NavCDiT.history_kv)
+        return HistoryCache(k=k, v=v, hint=hint)
 
     def logits_from_cache(
         self,
@@ -271,7 +272,13 @@ class NavWorldModel:
             )
         tokens = self._tokens(tokens, b, "tokens", allow_mask=True)
         out = self.net.apply(
-            {"params": params}, tokens, cond, cache.k, cache.v, method=NavCDiT.conditioned_logits
+            {"params": params},
+            tokens,
+            cond,
+            cache.k,
+            cache.v,
+            cache.hint,
+            method=NavCDiT.conditioned_logits,
         )
         return self.output_head.logits(out)
 

@@ -42,6 +42,10 @@ class NavConfig:
       attention: "xla" (every backend) or "cudnn" (cuDNN fused attention on NVIDIA GPUs, for
         the self- and cross-attention; needs dtype "bfloat16"). Same parameters either way.
         On an H100 "cudnn" made plans 12-25 % slower (docs/world_models.md).
+      last_frame_hint: add to each future token's input a projection (zero-initialised) of
+        the embedding of the same position's token in the last history frame (as masked),
+        so that "this token stays as it was" is a direct path instead of one learned through
+        cross-attention. Not in the paper (docs/world_models.md says why and what it does).
     """
 
     num_tokens: int = 16
@@ -63,6 +67,7 @@ class NavConfig:
     choice_temperature: float = 4.5
     dtype: str = "float32"
     attention: str = "xla"
+    last_frame_hint: bool = False
 
     def __post_init__(self):
         ints = ("num_tokens", "vocab_size", "context", "action_dim", "depth", "dim", "mlp_dim")
@@ -106,6 +111,10 @@ class NavConfig:
         if self.dtype not in _DTYPES:
             raise ValueError(f"NavConfig.dtype must be one of {_DTYPES}; got {self.dtype!r}")
         check_attention("NavConfig", self.attention, self.dtype)
+        if not isinstance(self.last_frame_hint, bool):
+            raise ValueError(
+                f"NavConfig.last_frame_hint must be a bool; got {self.last_frame_hint!r}"
+            )
 
     @property
     def num_decode_steps(self) -> int:

@@ -39,6 +39,7 @@ class HistoryCache:
 
     k: tuple[jax.Array, ...]  # L x f32/bf16 [Bh, H, S, Dh]
     v: tuple[jax.Array, ...]  # L x f32/bf16 [Bh, H, S, Dh]
+    hint: jax.Array | None = None  # f32/bf16 [Bh, N, C]: the last frame's input (last_frame_hint)
 
     @property
     def batch(self) -> int:
@@ -167,10 +168,13 @@ class NavCDiT(nn.Module):
     mlp_dim: int
     dtype: Any = jnp.float32
     attention: str = "xla"
+    last_frame_hint: bool = False
 
     def setup(self):
         dim, dtype = self.dim, self.dtype
         self.token_embed = nn.Embed(self.vocab_size + 1, dim, embedding_init=_init, dtype=dtype)
+        if self.last_frame_hint:  # zero-initialised: the model starts as the one without
+            self.hint_proj = nn.Dense(dim, dtype=dtype, kernel_init=nn.initializers.zeros)
         self.token_pos = self.param("token_pos", _init, (self.num_tokens, dim), jnp.float32)
         # Frames 0..tau-1 are the history (oldest first), frame tau the predicted one.
         self.frame_pos = self.param("frame_pos", _init, (self.context + 1, dim), jnp.float32)
@@ -184,14 +188,18 @@ class NavCDiT(nn.Module):
         self.final_norm = nn.LayerNorm(use_scale=False, use_bias=False, dtype=dtype)
         self.head = nn.Dense(self.out_dim, dtype=dtype, kernel_init=nn.initializers.zeros)
 
-    def history_kv(self, history: jax.Array) -> tuple[tuple[jax.Array, ...], ...]:
-        """history i32 [Bh, tau, N] -> (k, v), each L arrays [Bh, H, tau * N, Dh]."""
+    def history_kv(
+        self, history: jax.Array
+    ) -> tuple[tuple[jax.Array, ...], tuple[jax.Array, ...], jax.Array | None]:
+        """history i32 [Bh, tau, N] -> (k, v, hint): k and v L arrays [Bh, H, tau * N, Dh];
+        hint [Bh, N, C] (the last frame's contribution to the future's input) or None."""
         bh, tau, n = history.shape
+        embedded = self.token_embed(history)  # [Bh, tau, N, C]
         pos = self.token_pos[None, :] + self.frame_pos[:tau, None]  # f32 [tau, N, C]
-        h = self.token_embed(history) + pos.astype(self.dtype)
-        h = h.reshape(bh, tau * n, self.dim)
+        h = (embedded + pos.astype(self.dtype)).reshape(bh, tau * n, self.dim)
         kvs = [block.history_kv(h) for block in self.blocks]
-        return tuple(k for k, _ in kvs), tuple(v for _, v in kvs)
+        hint = self.hint_proj(embedded[:, -1]) if self.last_frame_hint else None
+        return tuple(k for k, _ in kvs), tuple(v for _, v in kvs), hint
 
     def condition(self, action: jax.Array, rel_time: jax.Array) -> FrameCondition:
         """action f32 [B, A], rel_time f32 [B] -> every adaLN modulation of the network.
@@ -210,10 +218,15 @@ class NavCDiT(nn.Module):
         cond: FrameCondition,
         k: tuple[jax.Array, ...],
         v: tuple[jax.Array, ...],
+        hint: jax.Array | None = None,
     ) -> jax.Array:
-        """tokens i32 [B, N], a `condition` of B rows, k/v L x [Bh, H, S, Dh] -> logits."""
+        """tokens i32 [B, N], a `condition` of B rows, k/v L x [Bh, H, S, Dh], hint [Bh, N, C]
+        or None -> logits (row b * M + m reads history row b, B = Bh * M)."""
         pos = self.token_pos + self.frame_pos[self.context]  # f32 [N, C]
         x = self.token_embed(tokens) + pos.astype(self.dtype)  # [B, N, C]
+        if hint is not None:
+            b, n, c = x.shape
+            x = (x.reshape(hint.shape[0], -1, n, c) + hint[:, None]).reshape(b, n, c)
         for i, block in enumerate(self.blocks):
             x = block(x, cond.blocks[i], k[i], v[i])
         shift, scale = cond.final
@@ -227,9 +240,11 @@ class NavCDiT(nn.Module):
         rel_time: jax.Array,
         k: tuple[jax.Array, ...],
         v: tuple[jax.Array, ...],
+        hint: jax.Array | None = None,
     ) -> jax.Array:
-        """tokens i32 [B, N], action f32 [B, A], rel_time f32 [B], k/v L x [Bh, H, S, Dh]."""
-        return self.conditioned_logits(tokens, self.condition(action, rel_time), k, v)
+        """tokens i32 [B, N], action f32 [B, A], rel_time f32 [B], k/v L x [Bh, H, S, Dh],
+        hint [Bh, N, C] or None."""
+        return self.conditioned_logits(tokens, self.condition(action, rel_time), k, v, hint)
 
     def __call__(self, history, tokens, action, rel_time):
         return self.future_logits(tokens, action, rel_time, *self.history_kv(history))
