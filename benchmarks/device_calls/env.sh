@@ -16,6 +16,6 @@ mkdir -p /tmp/jaxcache
     echo "jaxcache: $(ls /tmp/jaxcache | grep -c -- '-cache$') entries unpacked"
 trap 'python3 /tmp/src/benchmarks/device_calls/cache_pack.py /tmp/jaxcache "$OUT/jaxcache_$CALL.tgz" || true' EXIT
 B="python3 -m wmplan.cli bench"
-nvidia-smi --query-gpu=name,memory.total --format=csv > $OUT/gpu_$CALL.txt 2>&1
+nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv > $OUT/gpu_$CALL.txt 2>&1
 cd /tmp/src
 python3 benchmarks/device_calls/preflight.py | tee $OUT/preflight_$CALL.txt

@@ -29,7 +29,24 @@ def main() -> int:
         print("preflight: cannot import", line, flush=True)
     if not missing:
         print(f"preflight: all {len(MODULES)} modules import", flush=True)
+        print(cache_key_parts(), flush=True)
     return 1 if missing else 0
+
+
+def cache_key_parts() -> str:
+    """The machine's parts of a persistent-compilation-cache key (jax._src.cache_key: jaxlib
+    version, platform version, device kind): two machines whose lines differ cannot share
+    compiled programs. The ninth session's second H100 recompiled CompACT's training step
+    under a new key; this line says whether the machines differed."""
+    import jax
+    import jaxlib
+
+    device = jax.devices()[0]
+    return (
+        f"preflight: jax {jax.__version__}, jaxlib {jaxlib.__version__}, "
+        f"{device.platform} {device.device_kind!r}, platform_version "
+        f"{device.client.platform_version!r}"
+    )
 
 
 if __name__ == "__main__":
