@@ -6,6 +6,7 @@ import pytest
 
 from tests.data.test_tokens import tiny_world
 from wmplan import cli
+from wmplan.config import parse_key_values
 
 _SUBCOMMANDS = [
     ["tasks"],
@@ -151,3 +152,15 @@ def test_world_model_errors_exit_2(tmp_path_factory, tmp_path, capsys):
     )
     assert rc == 2
     assert "not a world-model run" in capsys.readouterr().err
+
+
+def test_set_items_parse_as_literals_or_strings():
+    parsed = parse_key_values(["image_size=64", "head=factorized", "frozen=True", "x=false",
+                               "levels=(8, 5)", " name =a=b"])  # fmt: skip
+    assert parsed == {"image_size": 64, "head": "factorized", "frozen": True, "x": False,
+                      "levels": (8, 5), "name": "a=b"}  # fmt: skip
+    for bad in ("image_size", "=3"):
+        with pytest.raises(ValueError, match=f"--set expects KEY=VALUE items; got '{bad}'"):
+            parse_key_values([bad])
+    with pytest.raises(SystemExit, match="error: --set expects KEY=VALUE items"):
+        cli._parse_overrides(["image_size"])

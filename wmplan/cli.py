@@ -6,11 +6,12 @@ Thin by design: it parses arguments and calls library functions.
 from __future__ import annotations
 
 import argparse
-import ast
 import functools
 import pathlib
 import sys
 from typing import Any
+
+from wmplan.config import parse_key_values
 
 
 def _setup_jax() -> None:
@@ -20,17 +21,10 @@ def _setup_jax() -> None:
 
 
 def _parse_overrides(items: list[str]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for item in items:
-        if "=" not in item:
-            raise SystemExit(f"error: --set expects key=value, got {item!r}")
-        key, value = item.split("=", 1)
-        try:
-            parsed = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            parsed = {"true": True, "false": False}.get(value.lower(), value)
-        out[key.strip()] = parsed
-    return out
+    try:
+        return parse_key_values(items, "--set")
+    except ValueError as e:
+        raise SystemExit(f"error: {e}") from None
 
 
 def _cmd_tasks(args) -> int:

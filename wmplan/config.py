@@ -1,14 +1,36 @@
 """Config overrides shared by every registry (tasks, tokenizers, world models).
 
 `apply_overrides(config, overrides)` replaces fields of a frozen dataclass config by name,
-refusing unknown names and values of the wrong type with an error that names the field.
+refusing unknown names and values of the wrong type with an error that names the field;
+`parse_key_values` reads them from command-line ``KEY=VALUE`` items.
 """
 
 from __future__ import annotations
 
+import ast
 import dataclasses
 from collections.abc import Mapping
 from typing import Any
+
+
+def parse_key_values(items: list[str], flag: str = "--set") -> dict[str, Any]:
+    """["features=target", "usage_weight=0.2"] -> {"features": "target", "usage_weight": 0.2}:
+    a value is the Python literal it spells (true / false in any case: bools), else a string.
+
+    Raises:
+      ValueError: an item without "=" or without a key, naming `flag`.
+    """
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep or not key.strip():
+            raise ValueError(f"{flag} expects KEY=VALUE items; got {item!r}")
+        try:
+            value = ast.literal_eval(text)
+        except (ValueError, SyntaxError):
+            value = {"true": True, "false": False}.get(text.lower(), text)
+        out[key.strip()] = value
+    return out
 
 
 def _check_type(owner: str, key: str, current: Any, value: Any) -> Any:

@@ -37,7 +37,6 @@ would accept. The cap is stored in the world-model run's config.
 from __future__ import annotations
 
 import argparse
-import ast
 import dataclasses
 import json
 import pathlib
@@ -45,6 +44,7 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from wmplan.config import parse_key_values
 from wmplan.experiments.stages import cached
 
 
@@ -445,26 +445,10 @@ def config_from_args(args: argparse.Namespace) -> NavExperiment:
         flag = {"preset": "model_preset", "compact_overrides": "compact_set"}.get(f.name, f.name)
         value = getattr(args, flag, None)
         if f.name == "compact_overrides" and value is not None:
-            value = _key_values(value, "--compact-set")
+            value = tuple(parse_key_values(value, "--compact-set").items())
         if value is not None:
             changes[f.name] = tuple(value) if isinstance(value, list) else value
     return dataclasses.replace(cfg, **changes)
-
-
-def _key_values(items: list[str], flag: str) -> tuple[tuple[str, Any], ...]:
-    """["features=target", "usage_weight=0.2"] -> (("features", "target"), ("usage_weight",
-    0.2)): values are Python literals where they parse as one, else strings."""
-    pairs = []
-    for item in items:
-        key, sep, text = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"{flag} expects KEY=VALUE items; got {item!r}")
-        try:
-            value = ast.literal_eval(text)
-        except (ValueError, SyntaxError):
-            value = text
-        pairs.append((key, value))
-    return tuple(pairs)
 
 
 def main(argv: list[str] | None = None) -> int:
