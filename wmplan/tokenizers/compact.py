@@ -205,9 +205,10 @@ class CompactTokenizer:
         None: encoded here from `images` with ``params["target"]``)."""
         if self.config.features == "vit":
             return images.astype(jnp.float32) / 255.0
-        if targets is None:
-            targets = self.target_tokens(params, images)
-        return self.target.codes(targets)
+        if targets is not None:
+            return self.target.codes(targets)
+        codes = self.target.encode_codes(params["target"], images)  # f32 [B, g, g, D_t]
+        return jax.lax.stop_gradient(codes.reshape(codes.shape[0], -1, codes.shape[-1]))
 
     def encode_codes(self, params: dict[str, Any], images: jax.Array) -> jax.Array:
         """images u8 [B, H, W, 3] -> FSQ codes f32 [B, N, D] (straight-through gradient)."""
