@@ -181,7 +181,7 @@ def test_train_idm_runs_reloads_and_evaluates(tmp_path_factory, capsys):
     out = tmp_path_factory.mktemp("idm") / "run"
     run = IDMRun(
         preset="tiny",
-        overrides=(("diffusion_steps", 20),),
+        overrides=(("diffusion_steps", 20), ("token_embed", "digits")),
         batch_size=8,
         steps=4,
         lr=1e-3,
@@ -195,6 +195,13 @@ def test_train_idm_runs_reloads_and_evaluates(tmp_path_factory, capsys):
     config = json.loads((out / "config.json").read_text())
     assert config["idm"]["action_dim"] == ACTION_DIM == idm.action_dim
     assert config["idm"]["action_low"] == [-1.0] * ACTION_DIM
+    # the tokenizer's FSQ levels travel in the config: "digits" embeds ids by them
+    from wmplan.train.tokenizer import load_tokenizer
+
+    tok, _ = load_tokenizer(world.tokenizer)
+    assert tuple(config["idm"]["levels"]) == tuple(tok.fsq.levels) == idm.config.levels
+    assert int(np.prod(idm.config.levels)) == idm.config.vocab_size
+    assert set(params["encoder"]["embed"]) == {"digits"}
     loaded, loaded_params = load_idm(out)
     assert loaded.config == idm.config
     for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(loaded_params), strict=True):

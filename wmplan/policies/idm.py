@@ -47,7 +47,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from wmplan.nn.layers import TransformerBlock, timestep_embedding
+from wmplan.nn.token_embed import check_token_embed, token_embedding
 from wmplan.policies import ddpm
+from wmplan.tokenizers.fsq import FSQ
 
 PRESETS = ("tiny", "small", "paper")
 _init = nn.initializers.normal(stddev=0.02)
@@ -70,6 +72,10 @@ class IDMConfig:
         all 1000). Fewer (e.g. 50) are ~T/S times faster and use the respaced schedule.
       action_low, action_high: optional per-dimension bounds (A floats each, low < high);
         given both, actions are normalised to [-1, 1] internally (module docstring).
+      levels: FSQ levels of the tokens (prod = V); needed for token_embed "digits" only
+        (`train_idm` takes them from the tokenizer).
+      token_embed: input embedding of the token ids: "table" (one row per id, the default) or
+        "digits" (the sum of one row per FSQ channel level; wmplan/nn/token_embed.py).
     """
 
     num_tokens: int = 16
@@ -85,6 +91,8 @@ class IDMConfig:
     sample_steps: int | None = None
     action_low: tuple[float, ...] | None = None
     action_high: tuple[float, ...] | None = None
+    levels: tuple[int, ...] | None = None
+    token_embed: str = "table"
 
     def __post_init__(self):
         names = (
@@ -122,6 +130,12 @@ class IDMConfig:
                 f"IDMConfig.sample_steps must be None or an int in [1, diffusion_steps="
                 f"{self.diffusion_steps}]; got {steps!r}"
             )
+        if self.levels is not None:
+            try:
+                object.__setattr__(self, "levels", FSQ(tuple(self.levels)).levels)
+            except (TypeError, ValueError) as e:
+                raise ValueError(f"IDMConfig.levels: {e}") from None
+        check_token_embed("IDMConfig", self.token_embed, self.levels, self.vocab_size)
         if (self.action_low is None) != (self.action_high is None):
             raise ValueError("IDMConfig.action_low and action_high must be given together")
         if self.action_low is not None:
@@ -179,11 +193,16 @@ class FrameEncoder(nn.Module):
     depth: int
     heads: int
     mlp_dim: int
+    token_embed: str = "table"
+    levels: tuple[int, ...] | None = None
 
     @nn.compact
     def __call__(self, tokens: jax.Array) -> jax.Array:
         b = tokens.shape[0]
-        x = nn.Embed(self.vocab_size, self.dim, embedding_init=_init, name="embed")(tokens)
+        embed = token_embedding(
+            self.token_embed, self.vocab_size, self.dim, levels=self.levels, name="embed"
+        )
+        x = embed(tokens)  # f32 [B, 2, N, C]
         pos = self.param("pos_embed", _init, (2, self.num_tokens, self.dim))  # (frame, token)
         x = (x + pos[None]).reshape(b, 2 * self.num_tokens, self.dim)  # f32 [B, 2N, C]
         for i in range(self.depth):
@@ -232,7 +251,9 @@ class IDMNet(nn.Module):
 
     def setup(self):
         c = self.config
-        self.encoder = FrameEncoder(c.num_tokens, c.vocab_size, c.dim, c.depth, c.heads, c.mlp_dim)
+        self.encoder = FrameEncoder(
+            c.num_tokens, c.vocab_size, c.dim, c.depth, c.heads, c.mlp_dim, c.token_embed, c.levels
+        )
         self.denoiser = ActionDenoiser(c.action_dim, c.denoiser_hidden, c.denoiser_layers, c.dim)
 
     def encode(self, tokens: jax.Array) -> jax.Array:

@@ -80,7 +80,7 @@ def to_batch(window: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
 def _idm_config(spec: dict[str, Any]):
     """The IDMConfig of a run's "idm" config entry."""
     overrides = dict(spec["overrides"])
-    for name in ("action_low", "action_high"):
+    for name in ("action_low", "action_high", "levels"):  # runs before 12-23 have no levels
         if spec.get(name) is not None:
             overrides[name] = tuple(spec[name])
     return preset(
@@ -153,6 +153,7 @@ def train_idm(
         "action_dim": len(low),
         "action_low": low if bounded else None,
         "action_high": high if bounded else None,
+        "levels": [int(v) for v in tok.fsq.levels],
     }
     idm = InverseDynamics(_idm_config(spec))
     tokens = encode_tokens(source, tokenizer_run, tokens_dir, (tok, tok_params), progress)

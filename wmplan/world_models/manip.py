@@ -122,6 +122,8 @@ class ManipWorldModel:
             mlp_dim=config.mlp_dim,
             dtype=jnp.dtype(config.dtype),
             out_dim=self.output_head.out_dim,
+            token_embed=config.token_embed,
+            levels=config.levels,
         )
 
     # -- static facts --------------------------------------------------------------------

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import numbers
 
+from wmplan.nn.token_embed import check_token_embed
 from wmplan.world_models import fsq_head, maskgit
 from wmplan.world_models.fsq_head import HEADS as HEADS
 
@@ -40,6 +41,8 @@ class ManipConfig:
         example over all H N future tokens (see `ManipWorldModel.loss`).
       temperature, choice_temperature: sampling defaults of `predict` (traced).
       dtype: compute dtype of the transformer ("float32" | "bfloat16"); logits are float32.
+      token_embed: input embedding of the token ids, "table" (one row per id) or "digits"
+        (the sum of one row per FSQ channel level; prod(levels) = V; wmplan/nn/token_embed.py).
     """
 
     num_tokens: int = 16
@@ -59,6 +62,7 @@ class ManipConfig:
     temperature: float = 1.0
     choice_temperature: float = 4.5
     dtype: str = "float32"
+    token_embed: str = "table"
 
     def __post_init__(self):
         ints = (
@@ -75,6 +79,7 @@ class ManipConfig:
             )
         levels = fsq_head.check_config("ManipConfig", self.head, self.levels, self.vocab_size)
         object.__setattr__(self, "levels", levels)
+        check_token_embed("ManipConfig", self.token_embed, self.levels, self.vocab_size)
         if self.mask_method not in maskgit.SCHEDULES:
             raise ValueError(
                 f"ManipConfig.mask_method must be one of {maskgit.SCHEDULES}; "

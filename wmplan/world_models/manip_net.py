@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from wmplan.nn.layers import AdaLNModulation, TransformerBlock, modulate
+from wmplan.nn.token_embed import token_embedding
 
 _init = nn.initializers.normal(stddev=0.02)
 
@@ -96,14 +97,17 @@ class BlockCausalTransformer(nn.Module):
     mlp_dim: int
     dtype: Any = jnp.float32
     out_dim: int | None = None
+    token_embed: str = "table"
+    levels: tuple[int, ...] | None = None
 
     @nn.compact
     def __call__(self, context: jax.Array, actions: jax.Array, future: jax.Array) -> jax.Array:
         b, h, n = future.shape
         tau, c = self.context, self.dim
-        embed = nn.Embed(
-            self.vocab_size + 1, c, embedding_init=_init, dtype=self.dtype, name="token_embed"
-        )
+        embed = token_embedding(  # ids in [0, V]: V is the mask id
+            self.token_embed, self.vocab_size, c, levels=self.levels, extra=1, dtype=self.dtype,
+            name="token_embed",
+        )  # fmt: skip
         ctx = embed(context.reshape(b, tau * n))  # [B, tau N, C]
         act = nn.Dense(c, dtype=self.dtype, name="action_embed")(actions.astype(self.dtype))
         fut = embed(future)  # [B, h, N, C]

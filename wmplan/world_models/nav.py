@@ -112,6 +112,8 @@ class NavWorldModel:
             dtype=jnp.dtype(config.dtype),
             attention=config.attention,
             last_frame_hint=config.last_frame_hint,
+            token_embed_kind=config.token_embed,
+            levels=config.levels,
         )
 
     # -- static facts ------------------------------------------------------------------------

@@ -12,6 +12,7 @@ import numbers
 from typing import Any
 
 from wmplan.nn.layers import check_attention
+from wmplan.nn.token_embed import check_token_embed
 from wmplan.world_models import fsq_head, maskgit
 from wmplan.world_models.fsq_head import HEADS as HEADS
 
@@ -46,6 +47,8 @@ class NavConfig:
         the embedding of the same position's token in the last history frame (as masked),
         so that "this token stays as it was" is a direct path instead of one learned through
         cross-attention. Not in the paper (docs/world_models.md says why and what it does).
+      token_embed: input embedding of the token ids, "table" (one row per id) or "digits"
+        (the sum of one row per FSQ channel level; prod(levels) = V; wmplan/nn/token_embed.py).
     """
 
     num_tokens: int = 16
@@ -68,6 +71,7 @@ class NavConfig:
     dtype: str = "float32"
     attention: str = "xla"
     last_frame_hint: bool = False
+    token_embed: str = "table"
 
     def __post_init__(self):
         ints = ("num_tokens", "vocab_size", "context", "action_dim", "depth", "dim", "mlp_dim")
@@ -83,6 +87,7 @@ class NavConfig:
             )
         levels = fsq_head.check_config("NavConfig", self.head, self.levels, self.vocab_size)
         object.__setattr__(self, "levels", levels)
+        check_token_embed("NavConfig", self.token_embed, self.levels, self.vocab_size)
         for name, hi_closed in (
             ("history_mask_prob", True),
             ("history_mask_max_ratio", True),

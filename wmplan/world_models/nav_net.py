@@ -25,6 +25,7 @@ from wmplan.nn.layers import (
     modulate,
     timestep_embedding,
 )
+from wmplan.nn.token_embed import token_embedding
 
 _init = nn.initializers.normal(stddev=0.02)
 _dense_init = nn.initializers.xavier_uniform()
@@ -169,10 +170,14 @@ class NavCDiT(nn.Module):
     dtype: Any = jnp.float32
     attention: str = "xla"
     last_frame_hint: bool = False
+    token_embed_kind: str = "table"
+    levels: tuple[int, ...] | None = None
 
     def setup(self):
         dim, dtype = self.dim, self.dtype
-        self.token_embed = nn.Embed(self.vocab_size + 1, dim, embedding_init=_init, dtype=dtype)
+        self.token_embed = token_embedding(  # ids in [0, V]: V is the mask id
+            self.token_embed_kind, self.vocab_size, dim, levels=self.levels, extra=1, dtype=dtype
+        )
         if self.last_frame_hint:  # zero-initialised: the model starts as the one without
             self.hint_proj = nn.Dense(dim, dtype=dtype, kernel_init=nn.initializers.zeros)
         self.token_pos = self.param("token_pos", _init, (self.num_tokens, dim), jnp.float32)
