@@ -24,7 +24,7 @@ _ARGS = [
     "--closed-loop-episodes", "2",
     "--closed-loop-steps", "2", "--population", "8", "--elites", "2", "--iterations", "1",
     "--idm-sample-steps", "4", "--video-windows", "4", "--batch-size", "4", "--fast-compile",
-    "--no-progress",
+    "--wm-set", "token_embed=digits", "--idm-set", "token_embed=digits", "--no-progress",
 ]  # fmt: skip
 
 
@@ -60,6 +60,12 @@ def test_tiny_pipeline_writes_the_tables(tmp_path, capsys):
     assert "| true frames (locator floor) |" in table and "R² read off reconstructions" in table
     idm = json.loads((out / "stages" / "idm_target.json").read_text())["result"]
     assert idm["pairs"] > 0 and idm["l1"] >= 0
+    assert idm["train_pairs"] == 2 * idm["pairs"]  # 6 training episodes, 3 held out
+    assert "R² on training pairs" in table and f"| {idm['train_r2']:.3f} |" in table
+    # --wm-set / --idm-set reach the runs' configs
+    assert ["token_embed", "digits"] in wm_config["world_model"]["overrides"]
+    idm_config = json.loads((out / "idm_target" / "config.json").read_text())["idm"]
+    assert ["token_embed", "digits"] in idm_config["overrides"]
     config = AgentConfig(parametrization="free", horizon=2, max_step=(0.05, 0.05))
     h = from_runs(str(out / "wm_target"), str(out / "idm_target"), config)
     assert (h.num_tokens, h.action_dim, h.context) == (64, 2, 2)

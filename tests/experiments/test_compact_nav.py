@@ -141,3 +141,9 @@ def test_flags_override_the_preset():
     assert cfg.compact_overrides == (("features", "target"), ("usage_weight", 0.2))
     with pytest.raises(ValueError, match="--compact-set expects KEY=VALUE items; got 'target'"):
         compact_nav.config_from_args(p.parse_args(["--compact-set", "target"]))
+    # --wm-set goes on top of the preset's world-model overrides (quickstart: factorised head)
+    args = p.parse_args(["--preset", "quickstart", "--wm-set", "token_embed=digits"])
+    cfg = compact_nav.config_from_args(args)
+    assert dict(cfg.wm_overrides) == {"head": "factorized", "token_embed": "digits"}
+    args = p.parse_args(["--preset", "quickstart", "--wm-set", "head=full"])
+    assert compact_nav.config_from_args(args).wm_overrides == (("head", "full"),)

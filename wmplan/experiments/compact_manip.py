@@ -42,6 +42,7 @@ import pathlib
 import time
 from typing import Any
 
+from wmplan.config import parse_key_values
 from wmplan.experiments.stages import cached
 
 TASKS = ("push", "manipulator")
@@ -61,6 +62,10 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--wm-head", default=None, choices=["full", "factorized"],
                    help="WM output head (default: full, the V-way softmax); factorized: one "
                         "softmax per FSQ channel, far cheaper on a CPU")  # fmt: skip
+    p.add_argument("--wm-set", nargs="+", default=[], metavar="KEY=VALUE",
+                   help="world-model config overrides, e.g. token_embed=digits")  # fmt: skip
+    p.add_argument("--idm-set", nargs="+", default=[], metavar="KEY=VALUE",
+                   help="IDM config overrides, e.g. token_embed=digits")  # fmt: skip
     p.add_argument("--image-size", type=int, default=None, help="default: the preset's")
     p.add_argument("--episodes", type=int, default=512)
     p.add_argument("--steps-per-episode", type=int, default=48)
@@ -124,19 +129,20 @@ def _table(args, tokens: dict[str, int], idm: dict, closed: dict, video: dict | 
         read = (readout or {}).get("results", {})
         lines += [
             "## Inverse dynamics on held-out frame pairs (CompACT Tab. 3)", "",
-            "| tokenizer | tokens/frame | L1 | R² | pairs | R² read off reconstructions "
-            "(found) |", "|---|---:|---:|---:|---:|---:|",
+            "| tokenizer | tokens/frame | L1 | R² | pairs | R² on training pairs | R² read off "
+            "reconstructions (found) |", "|---|---:|---:|---:|---:|---:|---:|",
         ]  # fmt: skip
         for name, m in idm.items():
             r = read.get(name)
             ref = "—" if r is None else f"{_fmt(r['r2'])} ({r['found']:.0%})"
+            fit = "—" if "train_r2" not in m else _fmt(m["train_r2"])
             lines.append(f"| {name} | {tokens[name]} | {m['l1']:.4f} | {_fmt(m['r2'])} | "
-                         f"{m['pairs']} | {ref} |")  # fmt: skip
+                         f"{m['pairs']} | {fit} | {ref} |")  # fmt: skip
         if readout is not None:
             t = readout["true_frames"]
             lines += [
                 f"| true frames (locator floor) | — | {t['l1']:.4f} | {_fmt(t['r2'])} | "
-                f"{readout['pairs']} | {t['found']:.0%} found |", "",
+                f"{readout['pairs']} | — | {t['found']:.0%} found |", "",
                 "R² read off reconstructions: the pusher located in the tokenizer's "
                 "reconstructions of both frames, its displacement scored as the action, no "
                 "learning (`wmplan.eval.action_readout`); 0 where it is not found.",
@@ -287,7 +293,8 @@ def main(argv: list[str] | None = None) -> int:
             ("head", args.wm_head),
         )
         if value is not None
-    )
+    ) + tuple(parse_key_values(args.wm_set, "--wm-set").items())
+    idm_overrides = tuple(parse_key_values(args.idm_set, "--idm-set").items())
 
     def wm_steps(name: str) -> int:
         if name == "target" and args.target_wm_steps is not None:
@@ -324,7 +331,8 @@ def main(argv: list[str] | None = None) -> int:
     for name, tok_dir in tokenizers.items():
         if name in wm_runs and time_left(f"training the IDM on {name} tokens"):
             run = IDMRun(
-                preset=args.idm_preset or args.preset, batch_size=args.batch_size * 2,
+                preset=args.idm_preset or args.preset, overrides=idm_overrides,
+                batch_size=args.batch_size * 2,
                 steps=args.idm_steps, lr=args.idm_lr, seed=args.seed, log_every=100,
                 ckpt_every=500,
             )  # fmt: skip
@@ -335,7 +343,13 @@ def main(argv: list[str] | None = None) -> int:
                         "sample_steps": args.idm_sample_steps, **trained}  # fmt: skip
 
             def eval_idm(d=run_dir):
-                return evaluate_idm(d, str(eval_data), steps=args.idm_sample_steps, seed=args.seed)
+                # held-out pairs for the table; the training pairs tell an IDM that learned
+                # and does not carry over from one that did not learn
+                held, fit = (
+                    evaluate_idm(d, str(data), steps=args.idm_sample_steps, seed=args.seed)
+                    for data in (eval_data, train_data)
+                )
+                return {**held, **{f"train_{k}": v for k, v in fit.items()}}
 
             idm_table[name] = cached(stages / f"idm_{name}.json", settings, eval_idm)
             print(name, json.dumps(idm_table[name]), flush=True)

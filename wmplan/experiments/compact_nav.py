@@ -431,6 +431,9 @@ def add_arguments(p: argparse.ArgumentParser, default_preset: str = "small") -> 
     p.add_argument("--closed-loop-on", nargs="+", default=None)
     p.add_argument("--compact-set", nargs="+", default=None, metavar="KEY=VALUE",
                    help="CompACT tokenizer config overrides, e.g. features=target")  # fmt: skip
+    p.add_argument("--wm-set", nargs="+", default=None, metavar="KEY=VALUE",
+                   help="world-model config overrides on top of the preset's, e.g. "
+                        "token_embed=digits")  # fmt: skip
     p.add_argument("--skip", nargs="+", default=None, choices=SKIPPABLE,
                    help="evaluation stages not to run")  # fmt: skip
     p.add_argument("--deadline", type=float, default=None, help="seconds; skip later stages")
@@ -442,10 +445,13 @@ def config_from_args(args: argparse.Namespace) -> NavExperiment:
     cfg = PRESETS[args.preset]
     changes = {}
     for f in dataclasses.fields(NavExperiment):
-        flag = {"preset": "model_preset", "compact_overrides": "compact_set"}.get(f.name, f.name)
-        value = getattr(args, flag, None)
+        flags = {"preset": "model_preset", "compact_overrides": "compact_set",
+                 "wm_overrides": "wm_set"}  # fmt: skip
+        value = getattr(args, flags.get(f.name, f.name), None)
         if f.name == "compact_overrides" and value is not None:
             value = tuple(parse_key_values(value, "--compact-set").items())
+        if f.name == "wm_overrides" and value is not None:  # on top of the preset's
+            value = tuple({**dict(cfg.wm_overrides), **parse_key_values(value, "--wm-set")}.items())
         if value is not None:
             changes[f.name] = tuple(value) if isinstance(value, list) else value
     return dataclasses.replace(cfg, **changes)
