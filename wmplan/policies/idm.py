@@ -1,7 +1,8 @@
 """Inverse dynamics model (IDM): the action between two consecutive frames' tokens, sampled
 by a DDPM (CompACT Sec. F, Fig. 3, Tab. 5).
 
-  tokens i32 [B, 2, N] -> embed over V ids + learned (frame, token) position embedding
+  tokens i32 [B, 2, N] -> embed (`token_embed`: a table over V ids, or one row per FSQ
+      channel level) + learned (frame, token) position embedding
       -> [B, 2N, C] -> depth x pre-LN TransformerBlock -> LayerNorm -> mean over 2N tokens
       = obs f32 [B, C]                                             (the "frame encoder")
   cond = [obs | MLP(sincos(t))]  f32 [B, 2C]       (t: the DDPM timestep, 0 .. T-1)
