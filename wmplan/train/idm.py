@@ -188,7 +188,8 @@ def train_idm(
         log_every=run.log_every,
         ckpt_every=run.ckpt_every,
         progress=progress,
-        allow_config_diff=("run.log_every",),
+        # idm.levels: the tokenizer's, fixed by tokenizer_run; runs before 12-23 lack it
+        allow_config_diff=("run.log_every", "idm.levels"),
         mesh=mesh,
         fsdp=fsdp,
     )
