@@ -25,7 +25,6 @@ from typing import Any
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from wmplan.tokenizers.fsq import FSQ
 
@@ -65,13 +64,11 @@ class DigitEmbed(nn.Module):
     @nn.compact
     def __call__(self, ids: jax.Array) -> jax.Array:
         fsq = FSQ(tuple(self.levels))
-        levels = np.asarray(fsq.levels)
         vocab = fsq.codebook_size
-        offsets = np.concatenate([[0], np.cumsum(levels)[:-1]]).astype(np.int32)  # [D]
-        table = self.param("digits", _init, (int(levels.sum()), self.features), jnp.float32)
+        table = self.param("digits", _init, (sum(fsq.levels), self.features), jnp.float32)
         ids = jnp.asarray(ids, jnp.int32)
         digits = fsq.indices_to_digits(jnp.minimum(ids, vocab - 1))  # i32 [..., D]
-        x = jnp.take(table, digits + offsets, axis=0).sum(axis=-2)  # f32 [..., C]
+        x = jnp.take(table, digits + fsq.digit_offsets, axis=0).sum(axis=-2)  # f32 [..., C]
         if self.extra:
             special = self.param("extra", _init, (self.extra, self.features), jnp.float32)
             rows = jnp.take(special, jnp.clip(ids - vocab, 0, self.extra - 1), axis=0)

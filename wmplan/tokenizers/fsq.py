@@ -149,6 +149,12 @@ class FSQ:
         return np.concatenate([[1], np.cumprod(self.levels[:-1])]).astype(np.int32)  # i32 [D]
 
     @property
+    def digit_offsets(self) -> np.ndarray:
+        """i32 [D]: where channel d's L_d levels start in a flat sum(levels) vector (the
+        factorised world-model head's logits, the digit embedding's rows)."""
+        return np.concatenate([[0], np.cumsum(self.levels[:-1])]).astype(np.int32)
+
+    @property
     def _half_width(self) -> np.ndarray:
         return (self._levels_np // 2).astype(np.float32)  # f32 [D]
 

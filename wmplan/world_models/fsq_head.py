@@ -84,7 +84,7 @@ class OutputHead:
         levels = np.asarray(self.fsq.levels)
         # Flat sum(levels) head outputs -> padded [D, Lmax] (static gather tables).
         lmax = int(levels.max())
-        offsets = np.concatenate([[0], np.cumsum(levels)[:-1]])
+        offsets = self.fsq.digit_offsets  # i32 [D]
         level_idx = np.arange(lmax)[None, :]
         self._valid = level_idx < levels[:, None]  # bool [D, Lmax]
         self._gather = np.where(self._valid, offsets[:, None] + level_idx, 0)  # i32 [D, Lmax]
