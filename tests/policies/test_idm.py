@@ -18,7 +18,8 @@ import numpy as np
 import optax
 import pytest
 
-from wmplan.policies.idm import IDMConfig, InverseDynamics, preset
+from wmplan.nn.layers import sincos_1d_pos_embed, sincos_2d_pos_embed
+from wmplan.policies.idm import IDMConfig, InverseDynamics, preset, token_place_embed
 from wmplan.train.idm import IDMRun, action_metrics, evaluate_idm, load_idm, train_idm
 
 _B, _N, _V, _K, _A = 64, 4, 8, 4, 2
@@ -90,6 +91,11 @@ def test_config_validation_names_the_field():
         preset("tiny", action_dim=2, action_low=(0.0,), action_high=(1.0,))
     with pytest.raises(ValueError, match="name"):
         preset("huge")
+    for field in ("pos_embed", "frame_fusion"):
+        with pytest.raises(ValueError, match=field):
+            _config(**{field: "rotary"})
+    with pytest.raises(ValueError, match="dim must be even"):
+        _config(dim=33, heads=1, pos_embed="sincos")
     paper = preset("paper")
     assert (paper.depth, paper.dim, paper.mlp_dim, paper.heads) == (4, 512, 2048, 8)  # Tab. 5
     assert (paper.denoiser_layers, paper.denoiser_hidden, paper.diffusion_steps) == (4, 512, 1000)
@@ -162,6 +168,31 @@ def test_tiny_idm_learns_the_token_shift_task(idm, trained):
         assert pred.shape == (256, _A) and np.all(np.abs(pred) <= _BOUND + 1e-6)  # clipped
         metrics = action_metrics(pred, true)
         assert metrics["r2"] > _R2_MIN, (steps, metrics)
+
+
+def test_place_embedding_and_the_encoder_variants():
+    # N = 16 is a 4 x 4 grid: 2-D sine-cosine (rows, then columns); N = 6 is not: 1-D.
+    grid = token_place_embed(8, 16)
+    np.testing.assert_allclose(grid, sincos_2d_pos_embed(8, 4, 4))
+    np.testing.assert_allclose(grid[5, :4], grid[6, :4])  # same row -> same row half
+    np.testing.assert_allclose(token_place_embed(8, 6), sincos_1d_pos_embed(8, np.arange(6)))
+    tokens = _task(jax.random.key(3), 5)["tokens"]
+    shapes = {}
+    for pos, fusion in (("learned", "sequence"), ("sincos", "channels")):
+        model = InverseDynamics(_config(pos_embed=pos, frame_fusion=fusion))
+        params = jax.jit(model.init)(jax.random.key(0))
+        shapes[pos] = {k: v.shape for k, v in params["encoder"].items() if k.endswith("_embed")}
+        obs = model.encode(params, tokens)
+        assert obs.shape == (5, 32) and bool(jnp.all(jnp.isfinite(obs)))
+        if fusion == "channels":  # one projection of the two frames' concatenated embeddings
+            assert params["encoder"]["fuse"]["kernel"].shape == (64, 32)
+            # swapping the frames changes the code: the fusion knows which frame is which
+            swapped = model.encode(params, tokens[:, ::-1])
+            assert float(jnp.abs(swapped - obs).max()) > 1e-4
+    # the default keeps its learned (frame, token) table (checkpoints restore unchanged);
+    # sincos learns only a row per frame
+    assert shapes["learned"]["pos_embed"] == (2, _N, 32) and "frame_embed" not in shapes["learned"]
+    assert shapes["sincos"]["frame_embed"] == (2, 1, 32) and "pos_embed" not in shapes["sincos"]
 
 
 def test_action_metrics_by_hand():

@@ -2,8 +2,10 @@
 by a DDPM (CompACT Sec. F, Fig. 3, Tab. 5).
 
   tokens i32 [B, 2, N] -> embed (`token_embed`: a table over V ids, or one row per FSQ
-      channel level) + learned (frame, token) position embedding
-      -> [B, 2N, C] -> depth x pre-LN TransformerBlock -> LayerNorm -> mean over 2N tokens
+      channel level) + (frame, token) position embedding (`pos_embed`: learned, or a fixed
+      sine-cosine of the token's place + a learned row per frame) = f32 [B, 2, N, C]
+      -> [B, 2N, C] (`frame_fusion="sequence"`) or Dense([B, N, 2C]) = [B, N, C] ("channels")
+      -> depth x pre-LN TransformerBlock -> LayerNorm -> mean over the tokens
       = obs f32 [B, C]                                             (the "frame encoder")
   cond = [obs | MLP(sincos(t))]  f32 [B, 2C]       (t: the DDPM timestep, 0 .. T-1)
   eps_hat = Dense -> FiLM -> SiLU -> Dense -> FiLM -> SiLU -> ... -> Dense(A)
@@ -47,12 +49,19 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from wmplan.nn.layers import TransformerBlock, timestep_embedding
+from wmplan.nn.layers import (
+    TransformerBlock,
+    sincos_1d_pos_embed,
+    sincos_2d_pos_embed,
+    timestep_embedding,
+)
 from wmplan.nn.token_embed import check_token_embed, token_embedding
 from wmplan.policies import ddpm
 from wmplan.tokenizers.fsq import FSQ
 
 PRESETS = ("tiny", "small", "paper")
+POS_EMBEDS = ("learned", "sincos")
+FRAME_FUSIONS = ("sequence", "channels")
 _init = nn.initializers.normal(stddev=0.02)
 _TIME_FEATURES = 256
 
@@ -77,6 +86,13 @@ class IDMConfig:
         (`train_idm` takes them from the tokenizer).
       token_embed: input embedding of the token ids: "table" (one row per id, the default) or
         "digits" (the sum of one row per FSQ channel level; wmplan/nn/token_embed.py).
+      pos_embed: "learned" (one free row per (frame, token), the default) or "sincos" (a fixed
+        sine-cosine embedding of the token's place, 2-D over the grid when N is a square, so
+        that the geometry of the grid is given rather than learned, plus a learned row per
+        frame).
+      frame_fusion: how the two frames meet: "sequence" (2N tokens side by side, the default)
+        or "channels" (the two embeddings of each token position concatenated and projected,
+        N tokens: a token sees its own change from the first layer on).
     """
 
     num_tokens: int = 16
@@ -94,6 +110,8 @@ class IDMConfig:
     action_high: tuple[float, ...] | None = None
     levels: tuple[int, ...] | None = None
     token_embed: str = "table"
+    pos_embed: str = "learned"
+    frame_fusion: str = "sequence"
 
     def __post_init__(self):
         names = (
@@ -137,6 +155,13 @@ class IDMConfig:
             except (TypeError, ValueError) as e:
                 raise ValueError(f"IDMConfig.levels: {e}") from None
         check_token_embed("IDMConfig", self.token_embed, self.levels, self.vocab_size)
+        for name, allowed in (("pos_embed", POS_EMBEDS), ("frame_fusion", FRAME_FUSIONS)):
+            if getattr(self, name) not in allowed:
+                raise ValueError(
+                    f"IDMConfig.{name} must be one of {allowed}; got {getattr(self, name)!r}"
+                )
+        if self.pos_embed == "sincos" and self.dim % 2:
+            raise ValueError(f"IDMConfig.dim must be even for pos_embed='sincos'; got {self.dim}")
         if (self.action_low is None) != (self.action_high is None):
             raise ValueError("IDMConfig.action_low and action_high must be given together")
         if self.action_low is not None:
@@ -182,6 +207,16 @@ def preset(name: str, **overrides: Any) -> IDMConfig:
     return IDMConfig(**{**sizes[name], **overrides})
 
 
+def token_place_embed(dim: int, num_tokens: int) -> np.ndarray:
+    """The fixed place embedding of `pos_embed="sincos"`: f32 [N, dim], 2-D sine-cosine over a
+    sqrt(N) x sqrt(N) row-major grid when N is a square and dim % 4 == 0 (the target
+    tokenizer's patch grid), else 1-D over the token index."""
+    side = int(round(np.sqrt(num_tokens)))
+    if side * side == num_tokens and dim % 4 == 0:
+        return sincos_2d_pos_embed(dim, side, side)
+    return sincos_1d_pos_embed(dim, np.arange(num_tokens))
+
+
 # -- modules -----------------------------------------------------------------------------------
 
 
@@ -196,16 +231,27 @@ class FrameEncoder(nn.Module):
     mlp_dim: int
     token_embed: str = "table"
     levels: tuple[int, ...] | None = None
+    pos_embed: str = "learned"
+    frame_fusion: str = "sequence"
 
     @nn.compact
     def __call__(self, tokens: jax.Array) -> jax.Array:
-        b = tokens.shape[0]
+        b, n, c = tokens.shape[0], self.num_tokens, self.dim
         embed = token_embedding(
-            self.token_embed, self.vocab_size, self.dim, levels=self.levels, name="embed"
+            self.token_embed, self.vocab_size, c, levels=self.levels, name="embed"
         )
         x = embed(tokens)  # f32 [B, 2, N, C]
-        pos = self.param("pos_embed", _init, (2, self.num_tokens, self.dim))  # (frame, token)
-        x = (x + pos[None]).reshape(b, 2 * self.num_tokens, self.dim)  # f32 [B, 2N, C]
+        if self.pos_embed == "learned":
+            pos = self.param("pos_embed", _init, (2, n, c))  # (frame, token)
+        else:  # fixed place of each token + a learned row per frame
+            place = jnp.asarray(token_place_embed(c, n))  # f32 [N, C]
+            pos = place[None] + self.param("frame_embed", _init, (2, 1, c))  # [2, N, C]
+        x = x + pos[None]  # f32 [B, 2, N, C]
+        if self.frame_fusion == "sequence":
+            x = x.reshape(b, 2 * n, c)  # f32 [B, 2N, C]
+        else:
+            x = jnp.concatenate([x[:, 0], x[:, 1]], axis=-1)  # f32 [B, N, 2C]
+            x = nn.Dense(c, name="fuse")(x)  # f32 [B, N, C]
         for i in range(self.depth):
             x = TransformerBlock(self.heads, self.mlp_dim, name=f"block{i}")(x)
         x = nn.LayerNorm(name="norm")(x)
@@ -253,7 +299,16 @@ class IDMNet(nn.Module):
     def setup(self):
         c = self.config
         self.encoder = FrameEncoder(
-            c.num_tokens, c.vocab_size, c.dim, c.depth, c.heads, c.mlp_dim, c.token_embed, c.levels
+            c.num_tokens,
+            c.vocab_size,
+            c.dim,
+            c.depth,
+            c.heads,
+            c.mlp_dim,
+            c.token_embed,
+            c.levels,
+            c.pos_embed,
+            c.frame_fusion,
         )
         self.denoiser = ActionDenoiser(c.action_dim, c.denoiser_hidden, c.denoiser_layers, c.dim)
 
