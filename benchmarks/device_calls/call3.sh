@@ -13,10 +13,9 @@ CALL=3; source "$(dirname "$0")/env.sh"
 # the first call of this: CompACT-16 2,000 steps (codebook perplexity 23), its world model
 # 3,000 (held-out accuracy 0.31 against copying's 0.38), the 256-token one 1,000 (0.78 against
 # 0.84), and the target IDM's 5,000 steps left it at R² -0.44 (the paper trains 100K steps of
-# batch 128). So the IDMs now train 20,000 steps: the target's ~225 s at 90 steps/s outlasts
-# the first call, whose `timeout` stops it between checkpoints (every 500 steps); the second
-# call resumes it, trains the CompACT IDM (~45 s at 450 steps/s) and runs the readout; a third
-# runs the closed loops and Fig. 10. Each IDM is now also scored on its training pairs.
-timeout 560 python3 experiments/compact_manip.py --task push --preset small --tokens 16 --episodes 384 --steps-per-episode 32 --heldout-episodes 64 --target-steps 800 --tok-steps 2000 --wm-steps 3000 --target-wm-steps 1000 --idm-steps 20000 --wm-horizon 4 --wm-decode-steps 8 --batch-size 32 --horizon 4 --population 32 --elites 4 --iterations 1 --closed-loop-episodes 8 --closed-loop-steps 20 --video-windows 32 --deadline 420 --no-progress --out /tmp/cm > $OUT/cm.log 2>&1
+# batch 128). The twelfth session (2026-12-23, H100, results/push_pipeline_small_h100_1223c.json)
+# ran it in three calls with the IDMs at 10,000 steps (as below): target IDM R² 0.84 on its
+# training pairs, -0.34 held out; call16.sh follows that up.
+timeout 575 python3 experiments/compact_manip.py --task push --preset small --tokens 16 --episodes 384 --steps-per-episode 32 --heldout-episodes 64 --target-steps 800 --tok-steps 2000 --wm-steps 3000 --target-wm-steps 1000 --idm-steps 10000 --wm-horizon 4 --wm-decode-steps 8 --batch-size 32 --horizon 4 --population 32 --elites 4 --iterations 1 --closed-loop-episodes 8 --closed-loop-steps 20 --video-windows 32 --deadline 470 --no-progress --out /tmp/cm > $OUT/cm.log 2>&1
 (cd /tmp/cm && find . \( -name '*.json' -o -name '*.md' -o -name '*.png' -o -name '*.jsonl' \) -not -path './data/*' -not -path '*/checkpoints/*' | tar czf $OUT/cm.tgz -T -)
 grep -v Delay $OUT/cm.log | grep -v bfc_allocator | tail -12
