@@ -5,8 +5,9 @@ CALL=16; source "$(dirname "$0")/env.sh"
 # pusher read off the same tokenizer's reconstructions scores 0.94. Two levers, each against
 # the default on the same tokenizer: four times the episodes (1,536; episode i depends only on
 # (seed, i), so the 384 are its first quarter) and the frame encoder that is given the grid's
-# geometry (pos_embed=sincos frame_fusion=channels). Every stage resumes, so the same call again
-# on a warm machine (or a fresh one: it starts over) goes on; a stage starts only before
+# geometry (pos_embed=sincos frame_fusion=channels); the data first, as on a synthetic grid
+# (docs/idm.md) fewer pairs opened the same gap and the options did not help. Every stage
+# resumes, so the same call again on a warm machine (or a fresh one: it starts over) goes on; a stage starts only before
 # $DEADLINE s. Sizes are variables so that a CPU smoke run can shrink them.
 W="python3 -m wmplan.cli"; D=${D:-/tmp/ci}; DEADLINE=${DEADLINE:-470}; PRESET=${PRESET:-small}
 EA=${EA:-384}; EB=${EB:-1536}; EH=${EH:-64}; S=${S:-32}; PX=${PX:-64}
@@ -22,8 +23,8 @@ stage "collect 1536 training episodes" col push_b $EB 0
 stage "collect 64 held-out episodes" col push_heldout $EH 1
 stage "target tokenizer on the 1536" $W train tokenizer --kind target --preset $PRESET --data $D/push_b --out $D/tok --steps $TOK_STEPS --batch-size 32 --lr 3e-4 --log-every 100 --ckpt-every 500 --set image_size=$PX --no-progress
 stage "IDM, default, 384 episodes" idm a push_a
-stage "IDM, sincos + channels, 384 episodes" idm a_sc push_a $SC
 stage "IDM, default, 1536 episodes" idm b push_b
+stage "IDM, sincos + channels, 384 episodes" idm a_sc push_a $SC
 stage "score on held-out pairs" ev heldout push_heldout $D/idm_a $D/idm_a_sc $D/idm_b
 stage "score on the 384 episodes' pairs (training pairs of all three)" ev train_a push_a $D/idm_a $D/idm_a_sc $D/idm_b
 stage "IDM, sincos + channels, 1536 episodes" idm b_sc push_b $SC
