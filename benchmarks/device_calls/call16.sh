@@ -8,7 +8,8 @@ CALL=16; source "$(dirname "$0")/env.sh"
 # geometry (pos_embed=sincos frame_fusion=channels); the data first, as on a synthetic grid
 # (docs/idm.md) fewer pairs opened the same gap and the options did not help. Every stage
 # resumes, so the same call again on a warm machine (or a fresh one: it starts over) goes
-# on; a stage starts only before $DEADLINE s. Sizes are variables so that a CPU smoke run can shrink them.
+# on; a stage starts only before $DEADLINE s. Sizes are variables so that a CPU smoke run
+# can shrink them.
 W="python3 -m wmplan.cli"; D=${D:-/tmp/ci}; DEADLINE=${DEADLINE:-470}; PRESET=${PRESET:-small}
 EA=${EA:-384}; EB=${EB:-1536}; EH=${EH:-64}; S=${S:-32}; PX=${PX:-64}
 TOK_STEPS=${TOK_STEPS:-800}; IDM_STEPS=${IDM_STEPS:-10000}; SAMPLE=${SAMPLE:-50}
