@@ -444,9 +444,9 @@ def config_from_args(args: argparse.Namespace) -> NavExperiment:
     """`PRESETS[args.preset]` with every flag that was given applied."""
     cfg = PRESETS[args.preset]
     changes = {}
+    flags = {"preset": "model_preset", "compact_overrides": "compact_set",
+             "wm_overrides": "wm_set"}  # fmt: skip
     for f in dataclasses.fields(NavExperiment):
-        flags = {"preset": "model_preset", "compact_overrides": "compact_set",
-                 "wm_overrides": "wm_set"}  # fmt: skip
         value = getattr(args, flags.get(f.name, f.name), None)
         if f.name == "compact_overrides" and value is not None:
             value = tuple(parse_key_values(value, "--compact-set").items())

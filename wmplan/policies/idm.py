@@ -298,18 +298,9 @@ class IDMNet(nn.Module):
 
     def setup(self):
         c = self.config
-        self.encoder = FrameEncoder(
-            c.num_tokens,
-            c.vocab_size,
-            c.dim,
-            c.depth,
-            c.heads,
-            c.mlp_dim,
-            c.token_embed,
-            c.levels,
-            c.pos_embed,
-            c.frame_fusion,
-        )
+        fields = ("num_tokens", "vocab_size", "dim", "depth", "heads", "mlp_dim", "token_embed",
+                  "levels", "pos_embed", "frame_fusion")  # fmt: skip
+        self.encoder = FrameEncoder(**{name: getattr(c, name) for name in fields})
         self.denoiser = ActionDenoiser(c.action_dim, c.denoiser_hidden, c.denoiser_layers, c.dim)
 
     def encode(self, tokens: jax.Array) -> jax.Array:
