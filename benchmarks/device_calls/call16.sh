@@ -8,16 +8,19 @@ CALL=16; source "$(dirname "$0")/env.sh"
 # geometry (pos_embed=sincos frame_fusion=channels); the data first, as on a synthetic grid
 # (docs/idm.md) fewer pairs opened the same gap and the options did not help. Every stage
 # resumes, so the same call again on a warm machine (or a fresh one: it starts over) goes
-# on; a stage starts only before $DEADLINE s. Sizes are variables so that a CPU smoke run
-# can shrink them.
+# on (a finished score is not redone); a stage starts only before $DEADLINE s, and at $CAP s
+# a watchdog stops the stage still running so that the results are packed before the
+# device's limit. Sizes are variables so that a CPU smoke run can shrink them.
 W="python3 -m wmplan.cli"; D=${D:-/tmp/ci}; DEADLINE=${DEADLINE:-470}; PRESET=${PRESET:-small}
 EA=${EA:-384}; EB=${EB:-1536}; EH=${EH:-64}; S=${S:-32}; PX=${PX:-64}
 TOK_STEPS=${TOK_STEPS:-800}; IDM_STEPS=${IDM_STEPS:-10000}; SAMPLE=${SAMPLE:-50}
 SC="--set pos_embed=sincos --set frame_fusion=channels"
-stage() { if [ $SECONDS -lt $DEADLINE ]; then echo "== [$SECONDS s] $1"; shift; "$@"; else echo "== deadline reached; skipping: $1"; fi; }
+CAP=${CAP:-560}
+stage() { if [ $SECONDS -lt $DEADLINE ] && [ $SECONDS -lt $CAP ]; then echo "== [$SECONDS s] $1"; shift; "$@"; else echo "== deadline reached; skipping: $1"; fi; }
 col() { $W collect --task push --episodes $2 --steps $S --out $D/$1 --seed $3 --set image_size=$PX --no-progress; }
 idm() { $W train idm --tokenizer $D/tok --data $D/$2 --out $D/idm_$1 --preset $PRESET --steps $IDM_STEPS --batch-size ${IB:-64} --lr 3e-4 --log-every 100 --ckpt-every 500 --no-progress "${@:3}"; }
-ev() { $W eval idm "${@:3}" --data $D/$2 --out $D/eval_$1 --steps $SAMPLE; }
+ev() { [ -f $D/eval_$1/idm_eval.json ] && echo "(done before)" || $W eval idm "${@:3}" --data $D/$2 --out $D/eval_$1 --steps $SAMPLE; }
+(sleep $CAP; pkill -f wmplan.cli) & WATCHDOG=$!
 {
 stage "collect 384 training episodes" col push_a $EA 0
 stage "collect 1536 training episodes" col push_b $EB 0
@@ -25,11 +28,14 @@ stage "collect 64 held-out episodes" col push_heldout $EH 1
 stage "target tokenizer on the 1536" $W train tokenizer --kind target --preset $PRESET --data $D/push_b --out $D/tok --steps $TOK_STEPS --batch-size 32 --lr 3e-4 --log-every 100 --ckpt-every 500 --set image_size=$PX --no-progress
 stage "IDM, default, 384 episodes" idm a push_a
 stage "IDM, default, 1536 episodes" idm b push_b
+stage "score both on held-out pairs" ev heldout push_heldout $D/idm_a $D/idm_b
+stage "score both on the 384 episodes' pairs (training pairs of both)" ev train_a push_a $D/idm_a $D/idm_b
 stage "IDM, sincos + channels, 384 episodes" idm a_sc push_a $SC
-stage "score on held-out pairs" ev heldout push_heldout $D/idm_a $D/idm_a_sc $D/idm_b
-stage "score on the 384 episodes' pairs (training pairs of all three)" ev train_a push_a $D/idm_a $D/idm_a_sc $D/idm_b
+stage "score it on held-out pairs" ev a_sc push_heldout $D/idm_a_sc
+stage "... on its training pairs" ev train_a_sc push_a $D/idm_a_sc
 stage "IDM, sincos + channels, 1536 episodes" idm b_sc push_b $SC
 stage "score it" ev b_sc push_heldout $D/idm_b_sc
 } > $OUT/ci.log 2>&1
+kill $WATCHDOG 2>/dev/null
 (cd $D && find . \( -name '*.json' -o -name '*.jsonl' \) -not -path './push_*' -not -path '*/checkpoints/*' -not -path '*/tokens/*' | tar czf $OUT/ci.tgz -T -)
 grep -v Delay $OUT/ci.log | grep -E "^==|r2|rror" | tail -20
