@@ -38,7 +38,8 @@ class _Parsed(Exception):
 
 
 def _commands() -> list[tuple[str, list[str]]]:
-    """(script name, argv after `timeout N`) of every timed command of every script."""
+    """(script name, argv after `timeout N` or `due NAME`) of every timed command of every
+    script."""
     found = []
     for script in sorted(CALLS.glob("call*.sh")):
         defined = {"B": "python3 -m wmplan.cli bench"}  # env.sh's
@@ -56,7 +57,7 @@ def _commands() -> list[tuple[str, list[str]]]:
                 continue
             while words and ("=" in words[0] or words[0] == "base"):  # VAR=value, call8's base
                 words = words[1:]
-            if not words or words[0] != "timeout":
+            if not words or words[0] not in ("timeout", "due"):  # `due NAME CMD`: call18.sh's
                 continue
             argv = words[2:]
             for stop in (">", ">>", "2>&1"):  # drop redirections
