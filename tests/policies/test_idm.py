@@ -171,11 +171,16 @@ def test_tiny_idm_learns_the_token_shift_task(idm, trained):
 
 
 def test_place_embedding_and_the_encoder_variants():
-    # N = 16 is a 4 x 4 grid: 2-D sine-cosine (rows, then columns); N = 6 is not: 1-D.
+    # N = 16 is a 4 x 4 grid: 2-D sine-cosine (rows, then columns); N = 6 is not: 1-D; both
+    # at the learned rows' init scale (RMS 0.02), not the raw sine-cosine's 1/sqrt(2).
+    scale = 0.02 * np.sqrt(2.0)
     grid = token_place_embed(8, 16)
-    np.testing.assert_allclose(grid, sincos_2d_pos_embed(8, 4, 4))
+    np.testing.assert_allclose(grid, sincos_2d_pos_embed(8, 4, 4) * scale, rtol=1e-6)
+    np.testing.assert_allclose(np.sqrt(np.mean(grid**2)), 0.02, rtol=1e-6)
     np.testing.assert_allclose(grid[5, :4], grid[6, :4])  # same row -> same row half
-    np.testing.assert_allclose(token_place_embed(8, 6), sincos_1d_pos_embed(8, np.arange(6)))
+    np.testing.assert_allclose(
+        token_place_embed(8, 6), sincos_1d_pos_embed(8, np.arange(6)) * scale, rtol=1e-6
+    )
     tokens = _task(jax.random.key(3), 5)["tokens"]
     shapes = {}
     for pos, fusion in (("learned", "sequence"), ("sincos", "channels")):

@@ -62,7 +62,8 @@ from wmplan.tokenizers.fsq import FSQ
 PRESETS = ("tiny", "small", "paper")
 POS_EMBEDS = ("learned", "sincos")
 FRAME_FUSIONS = ("sequence", "channels")
-_init = nn.initializers.normal(stddev=0.02)
+_INIT_STD = 0.02
+_init = nn.initializers.normal(stddev=_INIT_STD)
 _TIME_FEATURES = 256
 
 
@@ -87,9 +88,9 @@ class IDMConfig:
       token_embed: input embedding of the token ids: "table" (one row per id, the default) or
         "digits" (the sum of one row per FSQ channel level; wmplan/nn/token_embed.py).
       pos_embed: "learned" (one free row per (frame, token), the default) or "sincos" (a fixed
-        sine-cosine embedding of the token's place, 2-D over the grid when N is a square, so
-        that the geometry of the grid is given rather than learned, plus a learned row per
-        frame).
+        sine-cosine embedding of the token's place at the learned rows' scale, 2-D over the
+        grid when N is a square, so that the geometry of the grid is given rather than
+        learned, plus a learned row per frame).
       frame_fusion: how the two frames meet: "sequence" (2N tokens side by side, the default)
         or "channels" (the two embeddings of each token position concatenated and projected,
         N tokens: a token sees its own change from the first layer on).
@@ -210,11 +211,15 @@ def preset(name: str, **overrides: Any) -> IDMConfig:
 def token_place_embed(dim: int, num_tokens: int) -> np.ndarray:
     """The fixed place embedding of `pos_embed="sincos"`: f32 [N, dim], 2-D sine-cosine over a
     sqrt(N) x sqrt(N) row-major grid when N is a square and dim % 4 == 0 (the target
-    tokenizer's patch grid), else 1-D over the token index."""
+    tokenizer's patch grid), else 1-D over the token index; scaled to RMS 0.02, the learned
+    rows' init (a raw sine-cosine's RMS, 1/sqrt(2), is 35 times theirs and buried what a
+    token is under where it is)."""
     side = int(round(np.sqrt(num_tokens)))
     if side * side == num_tokens and dim % 4 == 0:
-        return sincos_2d_pos_embed(dim, side, side)
-    return sincos_1d_pos_embed(dim, np.arange(num_tokens))
+        raw = sincos_2d_pos_embed(dim, side, side)
+    else:
+        raw = sincos_1d_pos_embed(dim, np.arange(num_tokens))
+    return (raw * (_INIT_STD * np.sqrt(2.0))).astype(np.float32)
 
 
 # -- modules -----------------------------------------------------------------------------------
