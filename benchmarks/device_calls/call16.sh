@@ -7,25 +7,15 @@ CALL=16; source "$(dirname "$0")/env.sh"
 # (seed, i), so the 384 are its first quarter) and the frame encoder that is given the grid's
 # geometry (pos_embed=sincos frame_fusion=channels); the data first, as on a synthetic grid
 # (docs/idm.md) fewer pairs opened the same gap and the options did not help. Every stage
-# resumes, so the same call again on a warm machine (or a fresh one: it starts over) goes
-# on (a finished score is not redone); a stage starts only before $DEADLINE s, and at $CAP s
-# a watchdog stops the stage still running so that the results are packed before the
-# device's limit. Sizes are variables so that a CPU smoke run can shrink them.
-W="python3 -m wmplan.cli"; D=${D:-/tmp/ci}; DEADLINE=${DEADLINE:-470}; PRESET=${PRESET:-small}
-EA=${EA:-384}; EB=${EB:-1536}; EH=${EH:-64}; S=${S:-32}; PX=${PX:-64}
-TOK_STEPS=${TOK_STEPS:-800}; IDM_STEPS=${IDM_STEPS:-10000}; SAMPLE=${SAMPLE:-50}
-SC="--set pos_embed=sincos --set frame_fusion=channels"
-CAP=${CAP:-560}
-stage() { if [ $SECONDS -lt $DEADLINE ] && [ $SECONDS -lt $CAP ]; then echo "== [$SECONDS s] $1"; shift; "$@"; else echo "== deadline reached; skipping: $1"; fi; }
-col() { $W collect --task push --episodes $2 --steps $S --out $D/$1 --seed $3 --set image_size=$PX --no-progress; }
-idm() { $W train idm --tokenizer $D/tok --data $D/$2 --out $D/idm_$1 --preset $PRESET --steps $IDM_STEPS --batch-size ${IB:-64} --lr 3e-4 --log-every 100 --ckpt-every 500 --no-progress "${@:3}"; }
-ev() { [ -f $D/eval_$1/idm_eval.json ] && echo "(done before)" || $W eval idm "${@:3}" --data $D/$2 --out $D/eval_$1 --steps $SAMPLE; }
-(sleep $CAP; pkill -f wmplan.cli) & WATCHDOG=$!
+# resumes (push_idm_stages.sh), so the same call again on a warm machine (or a fresh one: it
+# starts over) goes on.
+D=${D:-/tmp/ci}; DEADLINE=${DEADLINE:-470}; IDM_STEPS=${IDM_STEPS:-10000}; IB=${IB:-64}
+source "$(dirname "$0")/push_idm_stages.sh"
 {
 stage "collect 384 training episodes" col push_a $EA 0
 stage "collect 1536 training episodes" col push_b $EB 0
 stage "collect 64 held-out episodes" col push_heldout $EH 1
-stage "target tokenizer on the 1536" $W train tokenizer --kind target --preset $PRESET --data $D/push_b --out $D/tok --steps $TOK_STEPS --batch-size 32 --lr 3e-4 --log-every 100 --ckpt-every 500 --set image_size=$PX --no-progress
+stage "target tokenizer on the 1536" tok push_b
 stage "IDM, default, 384 episodes" idm a push_a
 stage "IDM, default, 1536 episodes" idm b push_b
 stage "score both on held-out pairs" ev heldout push_heldout $D/idm_a $D/idm_b
@@ -37,5 +27,5 @@ stage "IDM, sincos + channels, 1536 episodes" idm b_sc push_b $SC
 stage "score it" ev b_sc push_heldout $D/idm_b_sc
 } > $OUT/ci.log 2>&1
 kill $WATCHDOG 2>/dev/null
-(cd $D && find . \( -name '*.json' -o -name '*.jsonl' \) -not -path './push_*' -not -path '*/checkpoints/*' -not -path '*/tokens/*' | tar czf $OUT/ci.tgz -T -)
+pack $OUT/ci.tgz
 grep -v Delay $OUT/ci.log | grep -E "^==|r2|rror" | tail -20
