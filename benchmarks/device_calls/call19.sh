@@ -6,7 +6,7 @@ CALL=19; source "$(dirname "$0")/env.sh"
 # 16 held-out pairs a row; the closed loop (8 episodes) on CompACT-8 only: a 256-token act is
 # ~24x a 16-token one (RESULTS.md, ~5 s), so 8 target episodes of 32 steps would take ~20 min.
 # The 256-token world model trains at ~11 steps/s (push), ~6 min of the 4,000 steps.
-# Resumes in /tmp/cn19 like call1.sh: run twice on one warm machine.
+# Resumes in /tmp/cn19 like call1.sh: it took three calls on one warm H200 (2026-12-23).
 timeout 570 python3 experiments/compact_nav.py --preset small --tokens 8 --pairs 16 --closed-loop-episodes 8 --wm-on target compact8 --closed-loop-on compact8 --skip tokenizer_eval --deadline 450 --no-progress --out /tmp/cn19 > $OUT/cn19.log 2>&1
 (cd /tmp/cn19 && find . \( -name '*.json' -o -name '*.png' -o -name '*.md' -o -name '*.jsonl' \) -not -path '*/checkpoints/*' -not -path './data/*' -not -path '*tokens*' | tar czf $OUT/cn19.tgz -T -)
 grep -v Delay $OUT/cn19.log | tail -14
