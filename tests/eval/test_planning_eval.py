@@ -13,7 +13,7 @@ from tests.data.test_tokens import tiny_world
 from tests.train.test_world_model_training import trained_run
 from wmplan.data.format import Dataset
 from wmplan.eval.metrics import ate, rpe
-from wmplan.eval.planning import _pairs, evaluate_planning, relative_poses
+from wmplan.eval.planning import _pairs, evaluate_planning, oracle_trajectories, relative_poses
 from wmplan.planning.agent import Agent, AgentConfig
 
 
@@ -57,8 +57,32 @@ def test_report_is_consistent_and_written(planned):
     assert report["ate_stand_still"] == pytest.approx(float(np.mean(still)), rel=1e-5)
     steps = np.sqrt(np.mean(np.sum(np.diff(truth[..., :2], axis=-2) ** 2, -1), -1))
     assert report["rpe_stand_still"] == pytest.approx(float(np.mean(steps)), rel=1e-5)
+    # the oracle reference: finite, and its own per-pair errors average to it
+    assert np.isfinite(report["ate_oracle"]) and report["ate_oracle"] >= 0
+    assert np.isfinite(report["rpe_oracle"]) and report["rpe_oracle"] >= 0
     for name in ("trajectories.png", "candidates.png"):
         assert Image.open(out / name).size[0] > 0
+
+
+def test_oracle_plan_reaches_a_goal_the_straight_line_can_reach(tmp_path_factory):
+    run = trained_run(tmp_path_factory, "nav")
+    h = 4
+    agent = Agent.from_run(
+        str(run), AgentConfig(horizon=h, population=64, elites=8, iterations=4, rollouts=1)
+    )
+    # two true paths that are straight lines without turning, inside the plan's bounds
+    # (|u_x| <= 4 x 0.3 m, |u_y| <= 4 x 0.15 m): the parametrisation can follow them exactly
+    goals = np.array([[0.8, 0.3], [-0.5, -0.4]], np.float32)
+    frac = np.arange(h + 1, dtype=np.float32)[:, None] / h
+    truth = np.concatenate([goals[:, None] * frac, np.zeros((2, h + 1, 1), np.float32)], -1)
+    oracle = oracle_trajectories(agent, truth)
+    assert oracle.shape == truth.shape
+    np.testing.assert_allclose(oracle[:, 0], 0.0)  # every plan starts at the start pose
+    reached = np.linalg.norm(oracle[:, -1, :2] - goals, axis=-1)
+    assert np.all(reached < 0.1), reached  # vs 0.85 / 0.64 m for standing still
+    assert float(np.max(ate(oracle, truth))) < 0.1
+    with pytest.raises(ValueError, match="truth must be"):
+        oracle_trajectories(agent, truth[:, :-1])
 
 
 def test_metrics_follow_evo_definitions():

@@ -31,6 +31,7 @@ def test_pipeline_runs_end_to_end_and_resumes(tmp_path):
     table = (tmp_path / "table.md").read_text()
     assert "| compact8 | 8 |" in table and "plan latency (ms)" in table
     assert f"{row['ate_stand_still']:.3f} / {row['rpe_stand_still']:.3f}" in table
+    assert f"{row['ate_oracle']:.3f} / {row['rpe_oracle']:.3f}" in table
     summary = json.loads((tmp_path / "planning_summary.json").read_text())
     assert summary[0]["tokenizer"] == "compact8"
     for name in ("eval/tokenizer_eval.json", "wm_eval/world_model_eval.json",

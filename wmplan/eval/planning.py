@@ -13,11 +13,16 @@ both through `wmplan.eval.metrics.ate` / `rpe`. All start/goal pairs are planned
 (`jax.vmap` of `Agent.act_with`); the plan latency is the median wall time of one jitted
 `agent.act` (batch 1, compile excluded).
 
+Two references come with every report, both on the same pairs: standing still at the start
+pose (what a plan has to beat) and the oracle plan (`oracle_trajectories`: the same CEM
+aimed at the true goal position, what a perfect world model and cost would give this search).
+
 Closed loop (`wmplan.planning.mpc.closed_loop`): reset held-out nav episodes, re-plan every
 step, report the success rate (goal within `tolerance` metres) and steps to success.
 
-Pictures: planned vs true trajectories, and the predicted final frames of the best and the
-worst candidate of a plan (CompACT Fig. 9) next to the start and goal frames.
+Pictures: planned vs true trajectories (with the oracle plan), and the predicted final
+frames of the best and the worst candidate of a plan (CompACT Fig. 9) next to the start and
+goal frames.
 """
 
 from __future__ import annotations
@@ -36,8 +41,9 @@ from wmplan.data.format import Dataset
 from wmplan.data.loader import WindowLoader
 from wmplan.eval.metrics import ate, rpe
 from wmplan.eval.plots import save_image_grid
-from wmplan.planning import mpc
+from wmplan.planning import cem, mpc
 from wmplan.planning.agent import Agent, AgentConfig, AgentState
+from wmplan.planning.costs import pose_distance
 from wmplan.planning.parametrize import integrate_actions
 
 
@@ -116,6 +122,44 @@ def plan_trajectories(
     }
 
 
+def oracle_trajectories(agent: Agent, truth: np.ndarray, seed: int = 0) -> np.ndarray:
+    """What this planner returns with a perfect world model and cost: poses f32 [B, H + 1, 3].
+
+    Each pair is planned with the agent's parametrisation and CEM settings (N, K, I, bounds,
+    initial distribution, `execute`), a candidate's cost being the distance of the final
+    position its actions reach (`integrate_actions`, no walls) from the true goal position
+    (`pose_distance`). Its ATE is the floor a learned world model and image cost can reach
+    under the protocol with this search; standing still is the ceiling it has to beat.
+
+    Args:
+      agent: supplies the planner (the world model and tokenizer are not used).
+      truth: f32 [B, H + 1, 3] true poses in the start frame (`relative_poses`).
+      seed: the CEM keys (one a pair).
+    """
+    truth = np.asarray(truth, np.float32)
+    h = agent.config.horizon
+    if truth.ndim != 3 or truth.shape[1:] != (h + 1, 3):
+        raise ValueError(f"truth must be f32 [B, H + 1 = {h + 1}, 3]; got {list(truth.shape)}")
+    cp, param = agent.cem_params, agent.parametrization
+
+    def one(key, goal):  # goal f32 [3]: the true final pose
+        def cost(candidates):  # f32 [N, *S] -> [N]
+            final = integrate_actions(param.to_actions(candidates))[:, -1]
+            return pose_distance(final, goal)
+
+        best, mean, _ = cem.minimize(
+            key, cost, cp.init_mean, cp.init_std, population=cp.population,
+            elites=cp.elites, iterations=cp.iterations, lower=cp.lower, upper=cp.upper,
+            min_std=cp.min_std, max_std=cp.max_std, momentum=cp.momentum,
+        )  # fmt: skip
+        return best if agent.config.execute == "best" else mean
+
+    keys = jax.random.split(jax.random.key(seed + 3), truth.shape[0])
+    decisions = jax.jit(jax.vmap(one))(keys, jnp.asarray(truth[:, -1]))  # f32 [B, *S]
+    planned = integrate_actions(param.to_actions(decisions))  # f32 [B, H, 3]
+    return np.asarray(jnp.concatenate([jnp.zeros_like(planned[:, :1]), planned], axis=1))
+
+
 def plan_latency(agent: Agent, obs: np.ndarray, goal: np.ndarray, repeats: int = 20) -> dict:
     """Median wall time of one `agent.act` (jitted, batch 1) after a compile call."""
     state = agent.init(obs, goal)
@@ -163,6 +207,9 @@ def _plot_trajectories(result: dict, path: pathlib.Path, count: int = 8) -> None
         t, p = result["truth"][i], result["pred"][i]
         ax.plot(t[:, 0], t[:, 1], "o-", ms=2, color="k", label="true")
         ax.plot(p[:, 0], p[:, 1], "o-", ms=2, color="tab:red", label="planned")
+        if "oracle" in result:
+            o = result["oracle"][i]
+            ax.plot(o[:, 0], o[:, 1], "--", lw=1, color="tab:gray", label="oracle plan")
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_title(f"ATE {result['ate'][i]:.2f} m", fontsize=8)
         ax.tick_params(labelsize=6)
@@ -240,7 +287,9 @@ def evaluate_planning(
 
     Returns:
       {"ate", "rpe" (means, metres), "ate_stand_still", "rpe_stand_still" (the same pairs'
-      errors of staying at the start pose: the baseline a plan has to beat), "ate_per_pair",
+      errors of staying at the start pose: the baseline a plan has to beat), "ate_oracle",
+      "rpe_oracle" (the same planner aimed at the true goal position, `oracle_trajectories`:
+      the floor a world model can reach), "ate_per_pair",
       "rpe_per_pair", "plan_latency", "closed_loop" (or None), "config"}.
     """
     agent = Agent.from_run(wm_run, config)
@@ -250,6 +299,7 @@ def evaluate_planning(
         agent, result["start_obs"][0], result["goal_obs"][0], repeats=latency_repeats
     )
     still = np.zeros_like(result["truth"])
+    result["oracle"] = oracle = oracle_trajectories(agent, result["truth"], seed=seed)
     report: dict[str, Any] = {
         "run": str(wm_run),
         "device": jax.devices()[0].device_kind,
@@ -259,6 +309,9 @@ def evaluate_planning(
         # the reference a planner has to beat: standing still at the start pose
         "ate_stand_still": float(np.mean(ate(still, result["truth"]))),
         "rpe_stand_still": float(np.mean(rpe(still, result["truth"]))),
+        # the floor: this CEM planning toward the true goal position (`oracle_trajectories`)
+        "ate_oracle": float(np.mean(ate(oracle, result["truth"]))),
+        "rpe_oracle": float(np.mean(rpe(oracle, result["truth"]))),
         "ate_per_pair": [float(x) for x in result["ate"]],
         "rpe_per_pair": [float(x) for x in result["rpe"]],
         "all_nonfinite_pairs": int(np.sum(result["all_nonfinite"])),

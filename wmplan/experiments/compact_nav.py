@@ -213,8 +213,9 @@ def format_table(rows: list[dict[str, Any]]) -> str:
     """Markdown table like CompACT Tab. 4 from `run`'s rows."""
     lines = [
         "| tokenizer | tokens/frame | ATE (m) | RPE (m) | ATE / RPE standing still (m) | "
-        "closed-loop success | steps to success | plan latency (ms) |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|",
+        "ATE / RPE oracle plan (m) | closed-loop success | steps to success | "
+        "plan latency (ms) |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in rows:
         cl = r.get("closed_loop")
@@ -223,9 +224,12 @@ def format_table(rows: list[dict[str, Any]]) -> str:
         steps = f"{steps:.1f}" if steps is not None else "—"
         still = r.get("ate_stand_still")
         still = f"{still:.3f} / {r['rpe_stand_still']:.3f}" if still is not None else "—"
+        oracle = r.get("ate_oracle")
+        oracle = f"{oracle:.3f} / {r['rpe_oracle']:.3f}" if oracle is not None else "—"
         lines.append(
             f"| {r['tokenizer']} | {r['num_tokens']} | {r['ate']:.3f} | {r['rpe']:.3f} | "
-            f"{still} | {success} | {steps} | {r['plan_latency']['median_s'] * 1e3:.1f} |"
+            f"{still} | {oracle} | {success} | {steps} | "
+            f"{r['plan_latency']['median_s'] * 1e3:.1f} |"
         )
     return "\n".join(lines)
 
