@@ -2,17 +2,9 @@ CALL=18; source "$(dirname "$0")/env.sh"
 # Issue 7's sweeps ("GPU commands" rows 9-11 of RESULTS.md), one process per sweep, into
 # /tmp/sw outside the re-extracted tree. The thirteenth session (2026-12-23, H100) ran the
 # population sweep (6 rows in ~330 s: ~18 s of compile a row, results/sweep_population_h100.json)
-# and the first rollouts row. `due NAME CMD...` runs CMD unless NAME finished in an earlier
-# call on this machine or $DEADLINE s have passed, under a timeout that ends at $CAP s, so
-# that the results are packed before the device's limit: run the call three times (two
-# sweeps a call, ~5 min each); each call redoes only the sweep it found unfinished.
-D=/tmp/sw; mkdir -p $D; DEADLINE=${DEADLINE:-330}; CAP=${CAP:-560}
-due() {
-    local name=$1; shift
-    if [ -f $D/$name.done ]; then echo "== $name: done before"
-    elif [ $SECONDS -ge $DEADLINE ]; then echo "== deadline reached; skipping: $name"
-    else echo "== [$SECONDS s] $name"; timeout $((CAP - SECONDS)) "$@" && touch $D/$name.done; fi
-}
+# and the first rollouts row. Each sweep is a `due` stage (due.sh): run the call three
+# times on one warm machine (two sweeps a call, ~5 min each).
+D=/tmp/sw; source benchmarks/device_calls/due.sh
 {
 due rollouts $B sweep --sweeps rollouts --out $D
 due horizon $B sweep --sweeps horizon --out $D
