@@ -4,6 +4,7 @@ computation, and the pictures — on the session's tiny nav world model."""
 from __future__ import annotations
 
 import json
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -13,8 +14,16 @@ from tests.data.test_tokens import tiny_world
 from tests.train.test_world_model_training import trained_run
 from wmplan.data.format import Dataset
 from wmplan.eval.metrics import ate, rpe
-from wmplan.eval.planning import _pairs, evaluate_planning, oracle_trajectories, relative_poses
+from wmplan.eval.planning import (
+    _pairs,
+    _ranks,
+    cost_rank_correlation,
+    evaluate_planning,
+    oracle_trajectories,
+    relative_poses,
+)
 from wmplan.planning.agent import Agent, AgentConfig
+from wmplan.planning.parametrize import StraightLine
 
 
 def test_relative_poses_puts_the_start_at_the_origin_facing_x():
@@ -60,6 +69,10 @@ def test_report_is_consistent_and_written(planned):
     # the oracle reference: finite, and its own per-pair errors average to it
     assert np.isfinite(report["ate_oracle"]) and report["ate_oracle"] >= 0
     assert np.isfinite(report["rpe_oracle"]) and report["rpe_oracle"] >= 0
+    corr = [x for x in report["cost_rank_correlation_per_pair"] if x is not None]
+    assert len(report["cost_rank_correlation_per_pair"]) == n and corr
+    assert all(-1 - 1e-6 <= x <= 1 + 1e-6 for x in corr)
+    assert report["cost_rank_correlation"] == pytest.approx(np.mean(corr))
     for name in ("trajectories.png", "candidates.png"):
         assert Image.open(out / name).size[0] > 0
 
@@ -92,3 +105,23 @@ def test_metrics_follow_evo_definitions():
     errors = 0.1 * np.arange(5.0)
     assert float(ate(pred, truth)[0]) == pytest.approx(np.sqrt(np.mean(errors**2)), rel=1e-5)
     assert float(rpe(pred, truth)[0]) == pytest.approx(0.1, rel=1e-5)
+
+
+def test_ranks_share_ties():
+    np.testing.assert_allclose(_ranks(np.array([3.0, 1.0, 3.0, 2.0])), [2.5, 0.0, 2.5, 1.0])
+
+
+def test_cost_rank_correlation_scores_how_costs_order_candidates():
+    agent = SimpleNamespace(parametrization=StraightLine(horizon=4))
+    rng = np.random.default_rng(0)
+    candidates = rng.uniform(-1, 1, (3, 10, 3)).astype(np.float32)  # (u_x, u_y, phi)
+    truth = np.zeros((3, 5, 3), np.float32)
+    truth[:, -1, :2] = [0.5, 0.2]  # the true goal position
+    dist = np.linalg.norm(candidates[..., :2] - truth[:, None, -1, :2], axis=-1)  # [3, 10]
+    costs = np.stack([dist**2, -dist, np.full(10, np.inf)])  # right order, reversed, none
+    costs[2, :2] = [1.0, 2.0]  # two finite costs: too few to rank
+    corr = cost_rank_correlation(agent, candidates, costs, truth)
+    np.testing.assert_allclose(corr[:2], [1.0, -1.0], atol=1e-6)
+    assert np.isnan(corr[2])
+    with pytest.raises(ValueError, match="must share B"):
+        cost_rank_correlation(agent, candidates, costs[:2], truth)

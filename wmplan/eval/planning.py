@@ -47,6 +47,12 @@ from wmplan.planning.costs import pose_distance
 from wmplan.planning.parametrize import integrate_actions
 
 
+def _nanmean(x: np.ndarray) -> float | None:
+    """Mean of the finite entries; None (JSON null) when there are none."""
+    x = np.asarray(x, np.float64)
+    return float(np.mean(x[np.isfinite(x)])) if np.isfinite(x).any() else None
+
+
 def relative_poses(poses: np.ndarray) -> np.ndarray:
     """Poses f32 [..., T, 3] (world x, y, yaw) -> the same poses in the frame of pose 0."""
     p = np.asarray(poses, np.float64)
@@ -158,6 +164,53 @@ def oracle_trajectories(agent: Agent, truth: np.ndarray, seed: int = 0) -> np.nd
     decisions = jax.jit(jax.vmap(one))(keys, jnp.asarray(truth[:, -1]))  # f32 [B, *S]
     planned = integrate_actions(param.to_actions(decisions))  # f32 [B, H, 3]
     return np.asarray(jnp.concatenate([jnp.zeros_like(planned[:, :1]), planned], axis=1))
+
+
+def _ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks 0..n-1 of a 1-d array, tied values sharing their mean rank."""
+    _, inverse, counts = np.unique(x, return_inverse=True, return_counts=True)
+    first = np.cumsum(counts) - counts  # rank of each distinct value's first occurrence
+    return (first + (counts - 1) / 2)[inverse]
+
+
+def cost_rank_correlation(
+    agent: Agent, candidates: np.ndarray, costs: np.ndarray, truth: np.ndarray
+) -> np.ndarray:
+    """Does the world model with its cost order the candidates as the truth does?
+
+    Per pair, Spearman's rank correlation between the candidates' planning costs and the
+    distance of the final position each candidate's actions reach (`integrate_actions`, no
+    walls) from the true goal position: 1 when the imagined futures rank the candidates as
+    reality would, ~0 when the ranking is no better than chance. Candidates with a
+    non-finite cost are left out; a pair with fewer than 3 finite ones gets NaN.
+
+    Args:
+      agent: supplies the parametrisation.
+      candidates: f32 [B, P, *S] the last CEM iteration's decisions (`info["candidates"]`).
+      costs: f32 [B, P] their costs (`info["candidate_costs"]`).
+      truth: f32 [B, H + 1, 3] true poses in the start frame.
+
+    Returns:
+      f32 [B].
+    """
+    costs, truth = np.asarray(costs, np.float64), np.asarray(truth, np.float32)
+    if costs.ndim != 2 or len(candidates) != len(costs) or len(truth) != len(costs):
+        raise ValueError(
+            f"candidates [B, P, ...], costs [B, P] and truth [B, H + 1, 3] must share B; got "
+            f"{list(np.shape(candidates))}, {list(costs.shape)}, {list(truth.shape)}"
+        )
+    reached = integrate_actions(agent.parametrization.to_actions(jnp.asarray(candidates)))
+    dist = np.asarray(pose_distance(reached[:, :, -1], jnp.asarray(truth[:, None, -1])))  # [B, P]
+    out = np.full(len(costs), np.nan, np.float32)
+    for i, (c, d) in enumerate(zip(costs, dist, strict=True)):
+        ok = np.isfinite(c)
+        if ok.sum() < 3:
+            continue
+        rc, rd = _ranks(c[ok]), _ranks(d[ok].astype(np.float64))
+        rc, rd = rc - rc.mean(), rd - rd.mean()
+        denom = np.sqrt(np.sum(rc**2) * np.sum(rd**2))
+        out[i] = np.sum(rc * rd) / denom if denom > 0 else np.nan
+    return out
 
 
 def plan_latency(agent: Agent, obs: np.ndarray, goal: np.ndarray, repeats: int = 20) -> dict:
@@ -289,7 +342,9 @@ def evaluate_planning(
       {"ate", "rpe" (means, metres), "ate_stand_still", "rpe_stand_still" (the same pairs'
       errors of staying at the start pose: the baseline a plan has to beat), "ate_oracle",
       "rpe_oracle" (the same planner aimed at the true goal position, `oracle_trajectories`:
-      the floor a world model can reach), "ate_per_pair",
+      the floor a world model can reach), "cost_rank_correlation" (mean over pairs of
+      `cost_rank_correlation`; None if no pair had 3 finite costs) and its "..._per_pair",
+      "ate_per_pair",
       "rpe_per_pair", "plan_latency", "closed_loop" (or None), "config"}.
     """
     agent = Agent.from_run(wm_run, config)
@@ -300,6 +355,9 @@ def evaluate_planning(
     )
     still = np.zeros_like(result["truth"])
     result["oracle"] = oracle = oracle_trajectories(agent, result["truth"], seed=seed)
+    rank_corr = cost_rank_correlation(
+        agent, result["candidates"], result["candidate_costs"], result["truth"]
+    )
     report: dict[str, Any] = {
         "run": str(wm_run),
         "device": jax.devices()[0].device_kind,
@@ -312,6 +370,9 @@ def evaluate_planning(
         # the floor: this CEM planning toward the true goal position (`oracle_trajectories`)
         "ate_oracle": float(np.mean(ate(oracle, result["truth"]))),
         "rpe_oracle": float(np.mean(rpe(oracle, result["truth"]))),
+        # does the imagined future rank the candidates as the true one does? (1: yes, 0: chance)
+        "cost_rank_correlation": _nanmean(rank_corr),
+        "cost_rank_correlation_per_pair": [float(x) if np.isfinite(x) else None for x in rank_corr],
         "ate_per_pair": [float(x) for x in result["ate"]],
         "rpe_per_pair": [float(x) for x in result["rpe"]],
         "all_nonfinite_pairs": int(np.sum(result["all_nonfinite"])),
