@@ -58,8 +58,9 @@ def _rollout_flops(
     here from calls with one unmasking step and no loop of more than one trip:
       nav: H * (hist + steps * (step1 - hist)), step1 = `step(steps=1)` (its count, given),
         hist = the history K/V encoding (`history_cache`), done once per frame;
-      manip: steps * (K * window1(w) + window1(R)) for H = K w + R, window1(h) = `rollout` of
-        h <= w frames with one step (one block-causal pass).
+      manip: K * window(w) + window(R) for H = K w + R, window(h) = ctx + steps *
+        (window1(h) - ctx), window1(h) = `rollout` of h <= w frames with one step, ctx = the
+        context's keys and values (`context_kv`), computed once a window.
     """
     horizon = actions.shape[1]
     if hasattr(wm, "history_cache"):
@@ -69,15 +70,16 @@ def _rollout_flops(
         return horizon * (hist + steps * (step1 - hist))
 
     window1 = jax.jit(lambda p, c, u, k: wm.rollout(p, c, u, k, steps=1))
+    ctx = _flops(jax.jit(wm.context_kv), params, history)
     full, rest = divmod(horizon, wm.horizon)
     total = 0.0
     for count, h in ((full, wm.horizon), (int(rest > 0), rest)):
         if count:
             f = _flops(window1, params, history, actions[:, :h], key)
-            if f is None:
+            if f is None or ctx is None:
                 return None
-            total += count * f
-    return steps * total
+            total += count * (ctx + steps * (f - ctx))
+    return total
 
 
 def bench(

@@ -164,6 +164,24 @@ def test_bfloat16_logits_are_finite(params, inputs):
     np.testing.assert_array_equal(jax.jit(wm.logits)(cast, *inputs), out)
 
 
+def test_cached_context_gives_the_full_sequence_logits(params, inputs):
+    # predict's unmasking iterations run the future's positions against the context's keys
+    # and values computed once: the same head outputs as the whole sequence, any horizon
+    context, actions, future = inputs
+    apply = jax.jit(_WM.net.apply)
+    kv = apply({"params": params}, context)  # depth x (k, v) [B, tau N, heads, Dh]
+    assert len(kv) == _CFG.depth and kv[0][0].shape == (_B, _TAU * _N, 2, 16)
+    for h in (1, _H):
+        full = apply({"params": params}, context, actions[:, :h], future[:, :h])
+        cached = apply({"params": params}, context, actions[:, :h], future[:, :h], context_kv=kv)
+        assert cached.shape == full.shape == (_B, h, _N, _V)
+        np.testing.assert_allclose(cached, full, rtol=1e-5, atol=1e-5)
+    # and the cache is the context's alone: other actions and futures leave it unchanged
+    other = apply({"params": params}, context, -actions, jnp.zeros_like(future))
+    wrong = apply({"params": params}, context, -actions, jnp.zeros_like(future), context_kv=kv)
+    np.testing.assert_allclose(wrong, other, rtol=1e-5, atol=1e-5)
+
+
 # -- inference -----------------------------------------------------------------------------------
 
 

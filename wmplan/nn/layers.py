@@ -141,9 +141,20 @@ class Attention(nn.Module):
 
     @nn.compact
     def __call__(
-        self, x: jax.Array, context: jax.Array | None = None, mask: jax.Array | None = None
-    ) -> jax.Array:
-        """x [B, T, C], context [B, S, Cc] (default: x), mask bool (see above) -> [B, T, C]."""
+        self,
+        x: jax.Array,
+        context: jax.Array | None = None,
+        mask: jax.Array | None = None,
+        *,
+        kv_prefix: tuple[jax.Array, jax.Array] | None = None,
+        return_kv: bool = False,
+    ) -> jax.Array | tuple[jax.Array, tuple[jax.Array, jax.Array]]:
+        """x [B, T, C], context [B, S, Cc] (default: x), mask bool (see above) -> [B, T, C].
+
+        kv_prefix: keys and values [B, P, H, Dh] computed earlier (`return_kv`) for P more
+        positions, attended before the S of `context` (the mask's columns are then P + S).
+        return_kv: also return this call's own (k, v) [B, S, H, Dh] (without the prefix).
+        """
         dim = x.shape[-1]
         hd = _head_dim(dim, self.num_heads)
         context = x if context is None else context
@@ -158,10 +169,15 @@ class Attention(nn.Module):
             )(inp)
 
         q, k, v = proj("query", x), proj("key", context), proj("value", context)
+        own = (k, v)
+        if kv_prefix is not None:
+            k = jnp.concatenate([kv_prefix[0].astype(k.dtype), k], axis=1)  # [B, P + S, H, Dh]
+            v = jnp.concatenate([kv_prefix[1].astype(v.dtype), v], axis=1)
         out = dot_product_attention(q, k, v, mask, implementation=self.implementation)
-        return nn.DenseGeneral(
+        out = nn.DenseGeneral(
             dim, axis=(-2, -1), dtype=self.dtype, kernel_init=_dense_init, name="out"
         )(out)
+        return (out, own) if return_kv else out
 
 
 class TransformerBlock(nn.Module):
@@ -173,13 +189,25 @@ class TransformerBlock(nn.Module):
     implementation: str | None = None
 
     @nn.compact
-    def __call__(self, x: jax.Array, mask: jax.Array | None = None) -> jax.Array:
+    def __call__(
+        self,
+        x: jax.Array,
+        mask: jax.Array | None = None,
+        *,
+        kv_prefix: tuple[jax.Array, jax.Array] | None = None,
+        return_kv: bool = False,
+    ) -> jax.Array | tuple[jax.Array, tuple[jax.Array, jax.Array]]:
+        """x [B, T, C] -> [B, T, C]; `kv_prefix` and `return_kv` as in `Attention` (a prefix
+        of positions whose keys and values were computed by an earlier call)."""
         h = nn.LayerNorm(dtype=self.dtype, name="norm1")(x)
-        x = x + Attention(
+        attn = Attention(
             self.num_heads, dtype=self.dtype, implementation=self.implementation, name="attn"
-        )(h, mask=mask)
+        )(h, mask=mask, kv_prefix=kv_prefix, return_kv=return_kv)
+        attn, kv = attn if return_kv else (attn, None)
+        x = x + attn
         h = nn.LayerNorm(dtype=self.dtype, name="norm2")(x)
-        return x + Mlp(self.mlp_dim, dtype=self.dtype, name="mlp")(h)
+        x = x + Mlp(self.mlp_dim, dtype=self.dtype, name="mlp")(h)
+        return (x, kv) if return_kv else x
 
 
 class CrossAttentionBlock(nn.Module):

@@ -231,6 +231,18 @@ class ManipWorldModel:
         future = self._future("future_tokens", future_tokens, actions, self.vocab_size + 1)
         return self.output_head.logits(self.net.apply({"params": params}, context, actions, future))
 
+    def context_kv(
+        self, params: dict[str, Any], context: jax.Array
+    ) -> tuple[tuple[jax.Array, jax.Array], ...]:
+        """The keys and values of the context's positions in every layer: `depth` pairs
+        [B, tau N, heads, dim / heads] (compute dtype).
+
+        The context's positions attend only to the context, so these do not depend on the
+        actions or the future tokens: `predict` computes them once a window and runs each
+        unmasking iteration on the future's positions alone (`BlockCausalTransformer`).
+        """
+        return self.net.apply({"params": params}, self._context("context", context))
+
     def log_probs(self, logits: jax.Array) -> jax.Array:
         """Joint log-probabilities f32 [..., V] from `logits` of either head (materialises V
         per token: for small V, tests and analysis)."""
@@ -302,10 +314,13 @@ class ManipWorldModel:
         """MaskGIT decoding of h <= horizon frames at once: i32 [B, h, N]."""
         b, h, _ = actions.shape
         n, head = self.num_tokens, self.output_head
+        context_kv = self.context_kv(params, context)  # once a window, not every iteration
 
         def tokens_to_logits(tokens):  # i32 [B, h N] -> f32 [B, h N, V] | [B, h N, D, Lmax]
             future = tokens.reshape(b, h, n)
-            out = self.net.apply({"params": params}, context, actions, future)
+            out = self.net.apply(
+                {"params": params}, context, actions, future, context_kv=context_kv
+            )
             return head.logits(out.reshape(b, h * n, head.out_dim))
 
         init = jnp.full((b, h * n), self.mask_id, jnp.int32)

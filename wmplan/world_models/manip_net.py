@@ -85,7 +85,14 @@ class BlockCausalTransformer(nn.Module):
     """(context i32 [B, tau, N], actions f32 [B, h, A], future i32 [B, h, N]) -> head outputs
     f32 [B, h, N, out_dim] for any 1 <= h <= max_horizon (the sequence, mask and position ids
     are built for h, a prefix of the max_horizon layout). out_dim: V (None, the default; the
-    full head's logits) or sum(levels) (the factorised head's flat per-channel logits)."""
+    full head's logits) or sum(levels) (the factorised head's flat per-channel logits).
+
+    The context's positions attend only to the context, so their keys and values do not
+    depend on the actions or the future tokens: ``net.apply(params, context)`` (actions and
+    future left out) returns them, a tuple of `depth` (k, v) pairs [B, tau N, H, Dh], and
+    ``net.apply(params, context, actions, future, context_kv=that)`` runs only the future's
+    positions against them (MaskGIT's iterations over one window share one context pass).
+    """
 
     num_tokens: int
     vocab_size: int
@@ -101,37 +108,66 @@ class BlockCausalTransformer(nn.Module):
     levels: tuple[int, ...] | None = None
 
     @nn.compact
-    def __call__(self, context: jax.Array, actions: jax.Array, future: jax.Array) -> jax.Array:
-        b, h, n = future.shape
-        tau, c = self.context, self.dim
+    def __call__(
+        self,
+        context: jax.Array,
+        actions: jax.Array | None = None,
+        future: jax.Array | None = None,
+        context_kv: tuple[tuple[jax.Array, jax.Array], ...] | None = None,
+    ) -> jax.Array | tuple[tuple[jax.Array, jax.Array], ...]:
+        b, tau, n, c = context.shape[0], self.context, self.num_tokens, self.dim
         embed = token_embedding(  # ids in [0, V]: V is the mask id
             self.token_embed, self.vocab_size, c, levels=self.levels, extra=1, dtype=self.dtype,
             name="token_embed",
         )  # fmt: skip
-        ctx = embed(context.reshape(b, tau * n))  # [B, tau N, C]
-        act = nn.Dense(c, dtype=self.dtype, name="action_embed")(actions.astype(self.dtype))
-        fut = embed(future)  # [B, h, N, C]
-        blocks = jnp.concatenate([act[:, :, None], fut], axis=2)  # [B, h, N + 1, C]
-        x = jnp.concatenate([ctx, blocks.reshape(b, h * (n + 1), c)], axis=1)  # [B, L, C]
-
+        h = 1 if future is None else future.shape[1]
         frame_ids, token_ids, type_ids = _position_ids(tau, h, n)  # static int32 [L]
         tables = {
             "frame_pos": tau + self.max_horizon,
             "token_pos": n + 1,
             "type_embed": 3,
         }
-        for (name, rows), ids in zip(tables.items(), (frame_ids, token_ids, type_ids), strict=True):
-            table = self.param(name, _init, (rows, c), jnp.float32)
-            x = x + table[ids].astype(self.dtype)[None]
-
-        mask = jnp.asarray(block_causal_mask(tau, h, n))  # bool [L, L]
-        for i in range(self.depth):
-            x = TransformerBlock(self.num_heads, self.mlp_dim, dtype=self.dtype, name=f"block_{i}")(
-                x, mask
+        pos = [  # three tables [L, C], added one by one as the model was trained
+            self.param(name, _init, (rows, c), jnp.float32)[ids].astype(self.dtype)
+            for (name, rows), ids in zip(
+                tables.items(), (frame_ids, token_ids, type_ids), strict=True
             )
+        ]
+
+        def add_pos(x: jax.Array, start: int) -> jax.Array:  # positions start.. of the layout
+            for table in pos:
+                x = x + table[None, start : start + x.shape[1]]
+            return x
+
+        blocks = [
+            TransformerBlock(self.num_heads, self.mlp_dim, dtype=self.dtype, name=f"block_{i}")
+            for i in range(self.depth)
+        ]
+        if future is None:  # the context's keys and values, layer by layer
+            x = add_pos(embed(context.reshape(b, tau * n)), 0)  # [B, tau N, C]
+            kvs = []
+            for block in blocks:  # context sees all of the context: no mask
+                x, kv = block(x, return_kv=True)
+                kvs.append(kv)
+            return tuple(kvs)
+
+        act = nn.Dense(c, dtype=self.dtype, name="action_embed")(actions.astype(self.dtype))
+        fut = embed(future)  # [B, h, N, C]
+        x = jnp.concatenate([act[:, :, None], fut], axis=2).reshape(b, h * (n + 1), c)
+        mask = jnp.asarray(block_causal_mask(tau, h, n))  # bool [L, L]
+        if context_kv is None:  # the whole sequence
+            ctx = embed(context.reshape(b, tau * n))  # [B, tau N, C]
+            x = add_pos(jnp.concatenate([ctx, x], axis=1), 0)  # [B, L, C]
+            for block in blocks:
+                x = block(x, mask)
+            x = x[:, tau * n :]
+        else:  # the future's rows only, attending to the cached context first
+            x = add_pos(x, tau * n)  # [B, h (N + 1), C]
+            for block, kv in zip(blocks, context_kv, strict=True):
+                x = block(x, mask[tau * n :], kv_prefix=kv)
         x = nn.LayerNorm(dtype=self.dtype, name="norm_out")(x)
 
-        body = x[:, tau * n :].reshape(b * h, n + 1, c)
+        body = x.reshape(b * h, n + 1, c)
         cond, feats = body[:, 0], body[:, 1:]  # [B h, C] action outputs, [B h, N, C] frames
         shift, scale = AdaLNModulation(2, c, self.dtype, name="head_mod")(cond)
         feats = nn.LayerNorm(use_scale=False, use_bias=False, dtype=self.dtype, name="head_norm")(
