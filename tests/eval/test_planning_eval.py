@@ -118,7 +118,7 @@ def test_cost_rank_correlation_scores_how_costs_order_candidates():
     truth = np.zeros((3, 5, 3), np.float32)
     truth[:, -1, :2] = [0.5, 0.2]  # the true goal position
     dist = np.linalg.norm(candidates[..., :2] - truth[:, None, -1, :2], axis=-1)  # [3, 10]
-    costs = np.stack([dist**2, -dist, np.full(10, np.inf)])  # right order, reversed, none
+    costs = np.stack([dist[0] ** 2, -dist[1], np.full(10, np.inf)])  # right, reversed, none
     costs[2, :2] = [1.0, 2.0]  # two finite costs: too few to rank
     corr = cost_rank_correlation(agent, candidates, costs, truth)
     np.testing.assert_allclose(corr[:2], [1.0, -1.0], atol=1e-6)
