@@ -128,6 +128,11 @@ def plan_trajectories(
     }
 
 
+def _final_positions(parametrization: Any, decisions: jax.Array) -> jax.Array:
+    """Decisions f32 [..., *S] -> the pose f32 [..., 3] their actions reach (no walls)."""
+    return integrate_actions(parametrization.to_actions(decisions))[..., -1, :]
+
+
 def oracle_trajectories(agent: Agent, truth: np.ndarray, seed: int = 0) -> np.ndarray:
     """What this planner returns with a perfect world model and cost: poses f32 [B, H + 1, 3].
 
@@ -150,8 +155,7 @@ def oracle_trajectories(agent: Agent, truth: np.ndarray, seed: int = 0) -> np.nd
 
     def one(key, goal):  # goal f32 [3]: the true final pose
         def cost(candidates):  # f32 [N, *S] -> [N]
-            final = integrate_actions(param.to_actions(candidates))[:, -1]
-            return pose_distance(final, goal)
+            return pose_distance(_final_positions(param, candidates), goal)
 
         best, mean, _ = cem.minimize(
             key, cost, cp.init_mean, cp.init_std, population=cp.population,
@@ -199,8 +203,8 @@ def cost_rank_correlation(
             f"candidates [B, P, ...], costs [B, P] and truth [B, H + 1, 3] must share B; got "
             f"{list(np.shape(candidates))}, {list(costs.shape)}, {list(truth.shape)}"
         )
-    reached = integrate_actions(agent.parametrization.to_actions(jnp.asarray(candidates)))
-    dist = np.asarray(pose_distance(reached[:, :, -1], jnp.asarray(truth[:, None, -1])))  # [B, P]
+    reached = _final_positions(agent.parametrization, jnp.asarray(candidates))  # [B, P, 3]
+    dist = np.asarray(pose_distance(reached, jnp.asarray(truth[:, None, -1])))  # [B, P]
     out = np.full(len(costs), np.nan, np.float32)
     for i, (c, d) in enumerate(zip(costs, dist, strict=True)):
         ok = np.isfinite(c)
