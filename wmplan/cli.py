@@ -375,8 +375,9 @@ def _cmd_quickstart(args) -> int:
     print(result["table"])
     print()
     print("pictures:")
-    for path in [preview, *sorted(out.glob("eval/*.png")), *sorted(out.glob("wm_eval/*.png")),
-                 *sorted(out.glob("plan_*/*.png"))]:  # fmt: skip
+    pictures = [*sorted(out.glob("eval/*.png")), *sorted(out.glob("wm_eval/*.png")),
+                *sorted(out.glob("plan_*/*.png")), *out.glob("ate_latency.png")]  # fmt: skip
+    for path in [preview, *pictures]:
         print(f"  {path}")
     print(f"table: {out / 'table.md'}")
     return 0

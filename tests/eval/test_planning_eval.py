@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 from types import SimpleNamespace
 
+import jax
 import numpy as np
 import pytest
 from PIL import Image
@@ -57,7 +58,16 @@ def test_report_is_consistent_and_written(planned):
     assert n >= 1 and len(report["ate_per_pair"]) == len(report["rpe_per_pair"]) == n
     assert report["ate"] == pytest.approx(np.mean(report["ate_per_pair"]))
     assert all(np.isfinite(x) and x >= 0 for x in report["ate_per_pair"] + report["rpe_per_pair"])
-    assert report["plan_latency"]["median_s"] > 0
+    lat = report["plan_latency"]
+    assert lat["median_s"] > 0 and lat["repeats"] == 2 and lat["compile_s"] > 0
+    # the compiled act's arguments are the agent's parameters that the act uses (the latent
+    # cost never reads the tokenizer's decoder: XLA drops it), the state, the frame and a key
+    agent = Agent.from_run(report["run"], AgentConfig(horizon=4, population=6, elites=2,
+                                                      rollouts=2))  # fmt: skip
+    param_bytes = sum(x.nbytes for x in jax.tree.leaves(agent.params))
+    mem = lat["memory"]
+    assert 0.1 * param_bytes < mem["argument"] < param_bytes + 2**20
+    assert mem["total"] == mem["temp"] + mem["argument"] + mem["output"] - mem["alias"]
     assert report["config"]["horizon"] == 4 and report["config"]["population"] == 6
     assert report["closed_loop"] is None
     # the stand-still reference: the RMS distance of the same pairs' true poses from the start

@@ -6,6 +6,7 @@ import json
 import math
 
 import pytest
+from PIL import Image
 
 from wmplan.experiments import compact_nav
 
@@ -35,7 +36,8 @@ def test_pipeline_runs_end_to_end_and_resumes(tmp_path):
     summary = json.loads((tmp_path / "planning_summary.json").read_text())
     assert summary[0]["tokenizer"] == "compact8"
     for name in ("eval/tokenizer_eval.json", "wm_eval/world_model_eval.json",
-                 "plan_compact8/planning.json", "plan_compact8/trajectories.png"):  # fmt: skip
+                 "plan_compact8/planning.json", "plan_compact8/trajectories.png",
+                 "ate_latency.png"):  # fmt: skip
         assert (tmp_path / name).is_file(), name
     # the world model was trained with the factorised head of the preset
     wm_config = json.loads((tmp_path / "wm_compact8" / "config.json").read_text())
@@ -87,7 +89,17 @@ def test_each_planning_row_rewrites_the_table_atomically(tmp_path):
         assert table.count("| compact8 | 8 |") == 1 and ("| target | 64 |" in table) == (
             len(rows) == 2
         )
-    assert not list(tmp_path.glob("*.tmp"))
+    assert not list(tmp_path.glob("*.tmp")) and not list(tmp_path.glob("*.tmp.png"))
+    # Fig. 8's picture is redrawn with the rows (these have no memory: equal bubbles)
+    assert Image.open(tmp_path / "ate_latency.png").size[0] > 0
+
+
+def test_ate_latency_picture_needs_a_latency(tmp_path):
+    from wmplan.eval.planning import plot_ate_latency
+
+    assert plot_ate_latency([{"tokenizer": "compact8", "num_tokens": 8, "ate": 0.5}],
+                            tmp_path / "a.png") is None  # fmt: skip
+    assert not (tmp_path / "a.png").exists()
 
 
 def test_deadline_skips_later_stages(tmp_path):

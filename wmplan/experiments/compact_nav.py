@@ -19,7 +19,9 @@ after an interruption or a deadline picks up where it stopped):
 Results land in ``<out>/eval/`` (tokenizer_eval.json, reconstructions.png),
 ``<out>/wm_eval/`` (world_model_eval.json, rollouts.png) and ``<out>/plan_<tokenizer>/``
 (planning.json, trajectories.png, candidates.png); the summary table is ``<out>/table.md``
-(and ``planning_summary.json``), rewritten after each planning and each closed-loop row.
+(and ``planning_summary.json``, and ``ate_latency.png``: ATE against plan latency with the
+act's memory as the bubble, CompACT Fig. 8), rewritten after each planning and each
+closed-loop row.
 
 Settings come in presets (`PRESETS`): ``quickstart`` (tiny models, a CPU finishes in
 minutes; what ``wmplan quickstart`` runs without a GPU), ``small`` (one GPU, ~20 minutes)
@@ -186,8 +188,10 @@ PRESETS: dict[str, NavExperiment] = {
 
 
 def _write_table(out: pathlib.Path, rows: list[dict], cfg: NavExperiment) -> None:
-    """Writes <out>/table.md and <out>/planning_summary.json for `rows` (each atomically,
-    through a temporary file)."""
+    """Writes <out>/table.md, <out>/planning_summary.json (each atomically, through a
+    temporary file) and <out>/ate_latency.png (CompACT Fig. 8) for `rows`."""
+    from wmplan.eval.planning import plot_ate_latency
+
     table = format_table(rows)
     planner = f"CEM N {cfg.population}, K 5, I 1, M {cfg.rollouts}, H 8, latent cost"
     device = rows[0]["device"]
@@ -197,6 +201,7 @@ def _write_table(out: pathlib.Path, rows: list[dict], cfg: NavExperiment) -> Non
         tmp = path.with_name(path.name + ".tmp")
         tmp.write_text(content)
         tmp.replace(path)
+    plot_ate_latency(rows, out / "ate_latency.png")
 
 
 def world_model_overrides(config: NavExperiment, num_tokens: int) -> tuple:

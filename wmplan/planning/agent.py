@@ -191,6 +191,14 @@ class Agent:
         """Plan and return the next action (one jitted program; see `act_with`)."""
         return self._act_jit(self.params, agent_state, obs, goal_obs, key)
 
+    def lower_act(
+        self, agent_state: AgentState, obs: jax.Array, goal_obs: jax.Array | None, key: jax.Array
+    ) -> Any:
+        """`act`'s program lowered for these arguments (`.compile()` it for XLA's cost and
+        memory analyses; the compiled program is called as ``compiled(agent.params, agent_state,
+        obs, goal_obs, key)``)."""
+        return self._act_jit.lower(self.params, agent_state, obs, goal_obs, key)
+
     # -- pure -----------------------------------------------------------------------------
     def _encode(self, tok_params: Any, image: jax.Array) -> jax.Array:
         return jnp.asarray(self.tokenizer.encode(tok_params, image[None])[0], jnp.int32)
