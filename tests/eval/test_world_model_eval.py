@@ -16,7 +16,7 @@ from wmplan.data import format as fmt
 from wmplan.data.tokens import TOKENS_KEY, encode_dataset
 from wmplan.eval.metrics import psnr
 from wmplan.eval.plots import save_image_grid
-from wmplan.eval.world_model import evaluate_world_models
+from wmplan.eval.world_model import evaluate_run, evaluate_world_models
 from wmplan.train.tokenizer import load_tokenizer
 
 _HORIZON = 4  # nav (tau 4) rolls out 4 frames; manip (tau 2, trained H 3) is clamped to 3
@@ -89,6 +89,18 @@ def test_report_contents_and_ranges(evaluated):
         ]
         np.testing.assert_allclose(m["copy_last_psnr"], copy, rtol=1e-4)
         assert all(np.isfinite(d) and d >= 0 for d in m["copy_last_code_distance"])
+        for key in ("shuffled_action_same_tokens", "shuffled_action_token_accuracy"):
+            assert len(m[key]) == h and all(0.0 <= a <= 1.0 for a in m[key]), key
+
+
+def test_one_window_has_no_other_actions_to_take(tmp_path_factory):
+    # with one window the "next window's" actions are its own: the same tokens come back
+    world = tiny_world(tmp_path_factory)
+    run = str(trained_run(tmp_path_factory, "nav"))
+    m, _ = evaluate_run(run, fmt.Dataset(world.heldout), horizon=_HORIZON, num_windows=1)
+    assert m["windows"] == 1
+    assert m["shuffled_action_same_tokens"] == [1.0] * _HORIZON
+    assert m["shuffled_action_token_accuracy"] == m["rollout_token_accuracy"]
 
 
 def test_rollout_strip(evaluated, tmp_path):

@@ -10,6 +10,10 @@ held-out windows for every run (τ context frames + H future frames with their a
   predictions feed back), decode each predicted frame with the tokenizer and compute PSNR
   against the true frame per horizon step, next to the tokenizer's own reconstruction PSNR of
   the true frames (the ceiling a perfect world model would reach);
+* action use: the same rollout (same key) with each window's actions taken from the next
+  window; the fraction of predicted tokens that stay the same (1.0: the model ignores its
+  actions, and a planner has nothing to rank candidates by) and the token accuracy then
+  (it should drop below the rollout's with the true actions);
 * the reference to beat: "copy the last context frame" for every future frame (its token
   accuracy, code distance and decoded PSNR per horizon step; consecutive frames are alike,
   so a world model that has not learned the dynamics scores below it);
@@ -94,6 +98,13 @@ def evaluate_run(
     acc_h = jnp.mean(pred == future, axis=(0, 2))  # f32 [H]
     dist_h = jnp.mean(tok.fsq.distance(pred, future), axis=0)  # f32 [H]
 
+    # does the model use the actions? The same rollout (same key) with every window's actions
+    # taken from the next window: a model that ignores them predicts the same tokens.
+    other = jnp.roll(actions[:, tau - 1 :], 1, axis=0)  # f32 [B, H, A]
+    pred_other = rollout(params, z[:, :tau], other, k_roll)  # i32 [B, H, N]
+    same_h = jnp.mean(pred_other == pred, axis=(0, 2))  # f32 [H]
+    other_acc_h = jnp.mean(pred_other == future, axis=(0, 2))  # f32 [H]
+
     # the reference a world model has to beat: every future frame = the last context frame
     last = z[:, tau - 1]  # i32 [B, N]
     copy_acc_h = jnp.mean(last[:, None] == future, axis=(0, 2))  # f32 [H]
@@ -128,6 +139,8 @@ def evaluate_run(
         "rollout_code_distance": [float(x) for x in dist_h],
         "rollout_psnr": [float(x) for x in psnr_pred],
         "tokenizer_psnr": [float(x) for x in psnr_recon],
+        "shuffled_action_same_tokens": [float(x) for x in same_h],
+        "shuffled_action_token_accuracy": [float(x) for x in other_acc_h],
         "copy_last_token_accuracy": [float(x) for x in copy_acc_h],
         "copy_last_code_distance": [float(x) for x in copy_dist_h],
         "copy_last_psnr": [float(x) for x in psnr_copy],

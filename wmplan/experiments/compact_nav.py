@@ -365,6 +365,10 @@ def run(
             log(f"   {name:10s} next-frame token accuracy {m['one_step_token_accuracy']:.3f}, "
                 f"rollout PSNR {psnr[0]:.2f} dB (step 1) .. {psnr[-1]:.2f} dB (step "
                 f"{len(psnr)})")  # fmt: skip
+            same = m.get("shuffled_action_same_tokens")  # (older caches: none)
+            if same:
+                log(f"   {'':10s} with another window's actions: {same[0]:.3f} of the step-1 "
+                    f"tokens unchanged (1.0: the actions are ignored)")  # fmt: skip
             if copy:
                 log(f"   {'':10s} copying the last frame instead: accuracy "
                     f"{m['copy_last_token_accuracy'][0]:.3f}, PSNR {copy[0]:.2f} .. "
