@@ -6,7 +6,8 @@
   per (size, head, cost), the compute floor dashed;
 * `sweep`: act latency against the swept setting, with the floor, and the plan's peak memory;
 * `bubble`: planning quality (ATE) against latency, bubble area = peak memory (CompACT
-  Fig. 8), when a planning-quality JSON is given (`load_ate`).
+  Fig. 8), when a planning-quality JSON is given (`load_ate`); `ate_latency_bubbles` draws
+  it, for the nav experiment too (`wmplan.eval.planning.plot_ate_latency`).
 """
 
 from __future__ import annotations
@@ -33,12 +34,16 @@ def _label(r: dict) -> str:
     return f"{r['size']} {r['tokenizer']}-{r['tokens']} {r['head'][:4]} {r['cost']}"
 
 
-def _save(fig, path: str) -> str:
-    pathlib.Path(path).parent.mkdir(parents=True, exist_ok=True)
+def _save(fig, path: str | pathlib.Path) -> str:
+    """Writes `fig` to `path` through a temporary file (no half-written picture)."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    tmp = path.with_suffix(".tmp.png")
+    fig.savefig(tmp, dpi=120)
     plt.close(fig)
-    return path
+    tmp.replace(path)
+    return str(path)
 
 
 def breakdown(rows: list[dict], path: str) -> str | None:
@@ -154,33 +159,46 @@ def load_ate(path: str | pathlib.Path) -> dict[tuple[str, int], float]:
     return out
 
 
-def bubble(rows: list[dict], ate: dict[tuple[str, int], float], path: str) -> str | None:
-    """ATE vs plan latency, bubble area ~ peak memory (CompACT Fig. 8)."""
-    pts = [
-        (r, ate[(r["tokenizer"], r["tokens"])])
-        for r in _ok(rows)
-        if (r["tokenizer"], r["tokens"]) in ate
-    ]
-    if not pts:
+def ate_latency_bubbles(
+    points: list[tuple[str, float, float, int]],
+    path: str | pathlib.Path,
+    *,
+    title: str = "ATE vs planning latency; bubble area = peak memory",
+    lines: tuple[tuple[str, float], ...] = (),
+) -> str | None:
+    """CompACT Fig. 8: `points` (label, ms per plan, ATE m, memory bytes or 0) as bubbles of
+    area ~ memory on a log latency axis, `lines` (label, ATE) as horizontal references.
+    Returns the path written, or None without points."""
+    if not points:
         return None
+    biggest = max(m for *_, m in points) or 1
     fig, ax = plt.subplots(figsize=(7, 5))
-    mems = [r.get("device_peak_bytes") or r["act"]["memory"]["total"] or 0 for r, _ in pts]
-    biggest = max(mems) or 1
-    for i, ((r, a), m) in enumerate(zip(pts, mems, strict=True)):
-        ax.scatter(r["act"]["median_ms"], a, s=80 + 2000 * m / biggest, alpha=0.5, color=f"C{i}")
-        ax.annotate(
-            f"{_label(r)}\n{m / 2**30:.2f} GiB",
-            (r["act"]["median_ms"], a),
-            fontsize=7,
-            ha="center",
-            va="center",
-        )
+    for i, (label, ms, a, m) in enumerate(points):
+        ax.scatter(ms, a, s=80 + 2000 * m / biggest, alpha=0.5, color=f"C{i}")
+        mem = f"\n{m / 2**30:.2f} GiB" if m >= 2**30 else f"\n{m / 2**20:.0f} MiB" if m else ""
+        ax.annotate(label + mem, (ms, a), fontsize=7, ha="center", va="center")
+    for (label, a), style in zip(lines, (":", "--", "-."), strict=False):
+        ax.axhline(a, ls=style, lw=1, color="gray", label=label)
+    if lines:
+        ax.legend(fontsize=7)
     ax.set_xscale("log")
     ax.margins(0.2)
     ax.set_xlabel("ms per plan (log)")
     ax.set_ylabel("ATE (m)")
-    ax.set_title("ATE vs planning latency; bubble area = peak memory")
+    ax.set_title(title, fontsize=9)
     return _save(fig, path)
+
+
+def bubble(rows: list[dict], ate: dict[tuple[str, int], float], path: str) -> str | None:
+    """ATE vs plan latency of `bench planning` rows, bubble area ~ peak memory (CompACT
+    Fig. 8); rows without an ATE in `ate` are left out."""
+    points = [
+        (_label(r), r["act"]["median_ms"], ate[(r["tokenizer"], r["tokens"])],
+         r.get("device_peak_bytes") or r["act"]["memory"]["total"] or 0)
+        for r in _ok(rows)
+        if (r["tokenizer"], r["tokens"]) in ate
+    ]  # fmt: skip
+    return ate_latency_bubbles(points, path)
 
 
 def planning_plots(report: dict[str, Any], prefix: str, ate_json: str | None = None) -> list:

@@ -220,29 +220,30 @@ def cost_rank_correlation(
 def plan_latency(agent: Agent, obs: np.ndarray, goal: np.ndarray, repeats: int = 20) -> dict:
     """Median wall time of one `agent.act` (batch 1) after its compile, and its memory.
 
-    Returns {"median_s", "compile_s" (lowering + compiling), "repeats", "memory": the
-    compiled act's bytes as XLA plans them (`wmplan.bench.timing.memory`: temp, argument,
-    output, alias, total; None where the backend has no analysis), "device_peak_bytes" (the
-    device allocator's high-water mark after the timed acts, GPU only; it covers the whole
-    process, so it is an upper bound)}.
+    Returns {"median_s", "compile_s" (lowering + compiling), "repeats", "timing" (ms:
+    `wmplan.bench.timing.time_calls`' median, spread and warm-up), "memory": the compiled
+    act's bytes as XLA plans them (`wmplan.bench.timing.memory`: temp, argument, output,
+    alias, total; None where the backend has no analysis), "device_peak_bytes" (the device
+    allocator's high-water mark after the timed acts, GPU only; it covers the whole process,
+    so it is an upper bound)}.
     """
-    from wmplan.bench.timing import device_peak_bytes, memory
+    from wmplan.bench.timing import device_peak_bytes, memory, time_calls
 
     state = agent.init(obs, goal)
     key = jax.random.key(0)
     t0 = time.perf_counter()
     act = agent.lower_act(state, obs, None, key).compile()
     compile_s = time.perf_counter() - t0
-    jax.block_until_ready(act(agent.params, state, obs, None, key))  # warm-up
-    times = []
-    for i in range(repeats):
-        t0 = time.perf_counter()
-        jax.block_until_ready(act(agent.params, state, obs, None, jax.random.fold_in(key, i)))
-        times.append(time.perf_counter() - t0)
+    calls = iter(range(repeats + 1))  # a fresh key a call: the warm-up's, then each repeat's
+    timing = time_calls(
+        lambda: act(agent.params, state, obs, None, jax.random.fold_in(key, next(calls))),
+        repeats=repeats,
+    )
     return {
-        "median_s": float(np.median(times)),
+        "median_s": timing["median_ms"] / 1e3,
         "compile_s": compile_s,
-        "repeats": repeats,
+        "repeats": timing["repeats"],
+        "timing": timing,
         "memory": memory(act),
         "device_peak_bytes": device_peak_bytes(),
     }
@@ -250,45 +251,27 @@ def plan_latency(agent: Agent, obs: np.ndarray, goal: np.ndarray, repeats: int =
 
 def plot_ate_latency(rows: list[dict[str, Any]], path: str | pathlib.Path) -> str | None:
     """CompACT Fig. 8 from planning rows (`evaluate_planning`'s reports with a "tokenizer"
-    name): ATE against plan latency (log), bubble area ~ the act's memory; standing still and
-    the oracle plan (the first row's, i.e. the same pairs) as horizontal lines. Returns the
-    path written, or None when no row has a latency."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    name): ATE against plan latency, bubble area ~ the act's memory, standing still and the
+    oracle plan (the first row's: the same pairs) as lines (`wmplan.bench.plots.
+    ate_latency_bubbles`). Returns the path written, or None when no row has a latency."""
+    from wmplan.bench.plots import ate_latency_bubbles
 
     rows = [r for r in rows if (r.get("plan_latency") or {}).get("median_s")]
-    if not rows:
-        return None
-    mems = [(r["plan_latency"].get("memory") or {}).get("total") or 0 for r in rows]
-    biggest = max(mems) or 1
-    fig, ax = plt.subplots(figsize=(6.5, 4.5))
-    for i, (r, m) in enumerate(zip(rows, mems, strict=True)):
-        x, y = r["plan_latency"]["median_s"] * 1e3, r["ate"]
-        ax.scatter(x, y, s=60 + 1500 * m / biggest, alpha=0.45, color=f"C{i}")
-        mem = f", {m / 2**20:.0f} MiB" if m else ""
-        ax.annotate(f"{r['tokenizer']}\n{r['num_tokens']} tok{mem}", (x, y), fontsize=7,
-                    ha="center", va="center")  # fmt: skip
-    for key, style, label in (("ate_stand_still", ":", "standing still"),
-                              ("ate_oracle", "--", "oracle plan")):  # fmt: skip
-        if rows[0].get(key) is not None:
-            ax.axhline(rows[0][key], ls=style, lw=1, color="gray", label=label)
-    ax.set_xscale("log")
-    ax.margins(0.25)
-    ax.set_xlabel("ms per plan (log)")
-    ax.set_ylabel("ATE (m)")
-    ax.set_title(f"ATE vs plan latency; bubble area = the act's memory\n"
-                 f"({rows[0].get('device', '')})", fontsize=9)  # fmt: skip
-    if ax.get_legend_handles_labels()[0]:
-        ax.legend(fontsize=7, loc="best")
-    fig.tight_layout()
-    path = pathlib.Path(path)
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    os.replace(tmp, path)
-    return str(path)
+    points = [
+        (f"{r['tokenizer']}\n{r['num_tokens']} tok", r["plan_latency"]["median_s"] * 1e3,
+         r["ate"], (r["plan_latency"].get("memory") or {}).get("total") or 0)
+        for r in rows
+    ]  # fmt: skip
+    lines = tuple(
+        (label, rows[0][key])
+        for key, label in (("ate_stand_still", "standing still"), ("ate_oracle", "oracle plan"))
+        if rows and rows[0].get(key) is not None
+    )
+    device = f" ({rows[0]['device']})" if rows and rows[0].get("device") else ""
+    return ate_latency_bubbles(
+        points, path, lines=lines,
+        title=f"ATE vs plan latency; bubble area = the act's memory{device}",
+    )  # fmt: skip
 
 
 def _candidate_frames(agent: Agent, result: dict, pairs: int, key: jax.Array) -> np.ndarray:
