@@ -1,0 +1,29 @@
+CALL=24; source "$(dirname "$0")/env.sh"
+# What issue 7 still needs after the sixteenth session (2026-12-24, H100: every plan latency
+# of call22.sh and the wm_steps / rollouts sweeps ran through call23.sh): the horizon,
+# agents, precision and size sweeps, then "GPU commands" rows 8 (the scaled model's plans),
+# 15 (manip context K/V once a window), 12 and 13 (training throughput). Each is a `due`
+# stage (due.sh): run the call up to three times on one warm machine; a fresh machine starts
+# over, so drop the stages RESULTS.md already has before running it again on one.
+D=/tmp/sw; source benchmarks/device_calls/due.sh
+mkdir -p /tmp/g24
+{
+due horizon $B sweep --sweeps horizon --out $D
+due agents $B sweep --sweeps agents --heads factorized --out $D
+due precision $B sweep --sweeps precision --preset small paper --out $D
+due size $B sweep --sweeps size --out $D
+D=/tmp/g24
+due scaled $B planning --preset scaled --tokens 8 16 --costs latent --out $D/planning_scaled.json
+due manip_ctxkv python3 -m benchmarks.world_models --kinds manip --presets small \
+    --heads factorized full --tokens 16 64 --batches 1 240 --repeats 10 \
+    --out $D/world_models_manip_small_ctxkv.json
+due train_small $B train --what target compact world-model --preset small --batch-size 64 \
+    --out $D/train_small.json
+due train_wm $B train --what world-model --preset paper scaled --batch-size 64 \
+    --out $D/train_wm.json
+due train_tok_paper $B train --what target compact --preset paper --batch-size 32 \
+    --out $D/train_tok_paper.json
+} > $OUT/c24.log 2>&1
+(cd /tmp/sw && tar czf $OUT/sw.tgz $(ls *.json *.png *.done 2>/dev/null))
+(cd /tmp/g24 && tar czf $OUT/g24.tgz $(ls *.json *.png *.done 2>/dev/null) 2>/dev/null)
+grep -v Delay $OUT/c24.log | grep -E "^==|\||rror" | tail -50
