@@ -116,7 +116,8 @@ def test_train_and_eval_world_model(tmp_path_factory, tmp_path, capsys):
     assert rc == 0
     assert "trained nav world model to step 2: {" in capsys.readouterr().out
     config = json.loads((run / "config.json").read_text())
-    assert config["world_model"] == {"kind": "nav", "preset": "tiny", "overrides": [["depth", 1]]}
+    assert config["world_model"]["overrides"] == [["depth", 1]]
+    assert config["world_model"]["action_scale"] == [1.0] * 3  # the data's actions are in [-1, 1]
     assert config["run"]["batch_size"] == 4 and config["run"]["steps"] == 2
     out = tmp_path / "eval"
     argv = ["eval", "world-model", str(run), "--data", world.heldout, "--out", str(out)]

@@ -7,6 +7,7 @@ session under pytest's base temp folder.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import pathlib
 
@@ -102,7 +103,10 @@ def test_nav_run_trains_and_reloads_matched_to_the_tokenizer(tiny, nav_run):
     assert all(np.isfinite(r["loss"]) and r["loss"] > 0 for r in history)
     assert _checkpoints(nav_run) == [2, 4]
     config = json.loads((nav_run / "config.json").read_text())
-    assert config["world_model"] == {"kind": "nav", "preset": "tiny", "overrides": [["depth", 1]]}
+    # The data's actions lie in [-1, 1] (tests/data/test_tokens.py): a scale of 1 per channel.
+    assert config["world_model"] == {
+        "kind": "nav", "preset": "tiny", "overrides": [["depth", 1]], "action_scale": [1.0] * 3
+    }  # fmt: skip
     assert config["tokenizer_run"] == tiny.tokenizer
     assert config["data"]["action_dim"] == ACTION_DIM
     assert config["data"]["windows"] == EPISODES * (FRAMES - 4)  # 4 windows of 5 per episode
@@ -110,6 +114,7 @@ def test_nav_run_trains_and_reloads_matched_to_the_tokenizer(tiny, nav_run):
     assert config["run"]["lr"] == 1e-3 and config["fit"]["optim"]["total_steps"] == 4
 
     wm, params, tok, _ = load_world_model(nav_run)
+    assert wm.config.action_scale == (1.0, 1.0, 1.0)
     assert (wm.num_tokens, wm.vocab_size) == (tok.num_tokens, tok.vocab_size) == (64, 1000)
     assert wm.config.levels == tuple(tok.fsq.levels) and wm.action_dim == ACTION_DIM
     assert wm.config.depth == 1 and wm.context == 4
@@ -131,8 +136,10 @@ def test_manip_run_trains_with_overrides(manip_run, manip_loaded):
     assert _checkpoints(manip_run) == [3, 6]
     config = json.loads((manip_run / "config.json").read_text())
     assert config["world_model"]["overrides"] == [["depth", 1], ["horizon", 3]]
+    assert config["world_model"]["action_scale"] == [1.0] * ACTION_DIM
     assert config["data"]["windows"] == EPISODES * (FRAMES - 4)  # tau 2 + H 3 = 5 frames
     wm, _, _, _ = manip_loaded
+    assert wm.config.action_scale == (1.0,) * ACTION_DIM
     assert (wm.horizon, wm.context, wm.num_tokens, wm.vocab_size) == (3, 2, 64, 1000)
     # The FSQ levels come from the tokenizer, as for nav (the factorised head needs them).
     assert wm.action_dim == ACTION_DIM and wm.config.levels == (8, 5, 5, 5)
@@ -247,3 +254,20 @@ def test_agent_from_run_picks_the_planner_for_the_run(tiny, nav_run, manip_run, 
     with pytest.raises(ValueError, match="config: .* pass an AgentConfig"):
         Agent.from_run(str(moved))
     assert Agent.from_run(str(moved), AgentConfig(max_step=(0.1,) * ACTION_DIM)) is not None
+
+
+def test_action_scale_comes_from_the_data_unless_the_run_sets_it(tiny):
+    """The scale is the data's largest |action| per channel; an override (None: raw actions)
+    wins; a run saved before the scale existed (no key) rebuilds with raw actions."""
+    from wmplan.train.world_model import _model_overrides, data_action_scale
+
+    meta = {"action_low": [-0.3, -0.15, -0.6], "action_high": [0.3, 0.1, 0.5]}
+    assert data_action_scale(RUNS["nav"], meta) == [0.3, 0.15, 0.6]
+    raw = dataclasses.replace(RUNS["nav"], overrides=(("action_scale", None),))
+    assert data_action_scale(raw, meta) is None
+    zero = {"action_low": [0.0] * 3, "action_high": [0.0] * 3}
+    assert data_action_scale(RUNS["nav"], zero) is None
+    old = {"kind": "nav", "preset": "tiny", "overrides": [["depth", 1]]}
+    assert _model_overrides(old) == {"depth": 1}
+    scaled = {**old, "action_scale": [2.0] * 3}
+    assert _model_overrides(scaled) == {"depth": 1, "action_scale": [2.0] * 3}

@@ -39,6 +39,7 @@ from wmplan.train.runs import StepBatches, check_positive_ints, optim_config, re
 from wmplan.train.sharding import barrier, is_primary, process_slice
 from wmplan.train.tokenizer import load_tokenizer
 from wmplan.world_models import registry as wm_registry
+from wmplan.world_models.action_scale import from_bounds
 
 
 @dataclasses.dataclass(frozen=True)
@@ -99,6 +100,25 @@ def to_batch(wm: Any, window: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
     }
 
 
+def data_action_scale(run: WorldModelRun, metadata: dict[str, Any]) -> list[float] | None:
+    """The action scale a run trains with: `action_scale.from_bounds` of the dataset's action
+    bounds, or None where the run's overrides set ``action_scale`` themselves (None there
+    keeps raw actions) or the bounds give none. Saved as config["world_model"]["action_scale"]."""
+    if any(name == "action_scale" for name, _ in run.overrides):
+        return None
+    scale = from_bounds(metadata["action_low"], metadata["action_high"])
+    return list(scale) if scale else None
+
+
+def _model_overrides(spec: dict[str, Any]) -> dict[str, Any]:
+    """A saved config["world_model"]'s overrides with its action scale (runs saved before the
+    scale existed have none: raw actions, as they were trained)."""
+    overrides = dict(spec["overrides"])
+    if spec.get("action_scale") is not None:
+        overrides["action_scale"] = spec["action_scale"]
+    return overrides
+
+
 def _batches(loader: WindowLoader, wm: Any) -> StepBatches:
     """Step-indexed model batches of `wm` over `loader` (exact resume); on several processes
     this process's rows of each (global) batch."""
@@ -121,7 +141,7 @@ def encode_tokens(source: Dataset, tokenizer_run: str, tokens_dir, tokenizer, pr
 def make_from_config(config: dict[str, Any], tokenizer: Any, action_dim: int):
     spec = config["world_model"]
     return wm_registry.for_tokenizer(
-        spec["kind"], spec["preset"], tokenizer, action_dim, **dict(spec["overrides"])
+        spec["kind"], spec["preset"], tokenizer, action_dim, **_model_overrides(spec)
     )
 
 
@@ -178,7 +198,13 @@ def train_world_model(
     tok, tok_params = load_tokenizer(tokenizer_run)
     source = Dataset(data)
     action_dim = len(source.metadata["action_low"])
-    wm = wm_registry.for_tokenizer(run.kind, run.preset, tok, action_dim, **dict(run.overrides))
+    spec = {
+        "kind": run.kind,
+        "preset": run.preset,
+        "overrides": [list(kv) for kv in run.overrides],
+        "action_scale": data_action_scale(run, source.metadata),
+    }
+    wm = wm_registry.for_tokenizer(run.kind, run.preset, tok, action_dim, **_model_overrides(spec))
     tokens = encode_tokens(source, tokenizer_run, tokens_dir, (tok, tok_params), progress)
     loader = WindowLoader(
         tokens,
@@ -190,11 +216,7 @@ def train_world_model(
         frame_skip=run.frame_skip,
     )
     config = {
-        "world_model": {
-            "kind": run.kind,
-            "preset": run.preset,
-            "overrides": [list(kv) for kv in run.overrides],
-        },
+        "world_model": spec,
         "tokenizer_run": str(tokenizer_run),
         "data": {
             "path": str(data),

@@ -124,6 +124,7 @@ class ManipWorldModel:
             out_dim=self.output_head.out_dim,
             token_embed=config.token_embed,
             levels=config.levels,
+            action_scale=config.action_scale,
         )
 
     # -- static facts --------------------------------------------------------------------

@@ -13,6 +13,7 @@ import numbers
 
 from wmplan.nn.token_embed import check_token_embed
 from wmplan.world_models import fsq_head, maskgit
+from wmplan.world_models.action_scale import check_action_scale
 from wmplan.world_models.fsq_head import HEADS as HEADS
 
 PRESETS = ("tiny", "small", "paper")
@@ -43,6 +44,9 @@ class ManipConfig:
       dtype: compute dtype of the transformer ("float32" | "bfloat16"); logits are float32.
       token_embed: input embedding of the token ids, "table" (one row per id) or "digits"
         (the sum of one row per FSQ channel level; prod(levels) = V; wmplan/nn/token_embed.py).
+      action_scale: A positive floats the actions are divided by before their embedding (about
+        [-1, 1] whatever the units); None: raw. `train_world_model` sets it from the dataset's
+        action bounds unless the run's overrides give one (wmplan/world_models/action_scale.py).
     """
 
     num_tokens: int = 16
@@ -63,6 +67,7 @@ class ManipConfig:
     choice_temperature: float = 4.5
     dtype: str = "float32"
     token_embed: str = "table"
+    action_scale: tuple[float, ...] | None = None
 
     def __post_init__(self):
         ints = (
@@ -95,6 +100,8 @@ class ManipConfig:
                 raise ValueError(f"ManipConfig.{name} must be a real >= 0; got {value!r}")
         if self.dtype not in _DTYPES:
             raise ValueError(f"ManipConfig.dtype must be one of {_DTYPES}; got {self.dtype!r}")
+        scale = check_action_scale("ManipConfig", self.action_scale, self.action_dim)
+        object.__setattr__(self, "action_scale", scale)
 
 
 def preset(name: str) -> ManipConfig:

@@ -106,6 +106,7 @@ class BlockCausalTransformer(nn.Module):
     out_dim: int | None = None
     token_embed: str = "table"
     levels: tuple[int, ...] | None = None
+    action_scale: tuple[float, ...] | None = None  # the actions are divided by it (ManipConfig)
 
     @nn.compact
     def __call__(
@@ -151,6 +152,8 @@ class BlockCausalTransformer(nn.Module):
                 kvs.append(kv)
             return tuple(kvs)
 
+        if self.action_scale is not None:
+            actions = actions / jnp.asarray(self.action_scale, jnp.float32)  # ~[-1, 1]
         act = nn.Dense(c, dtype=self.dtype, name="action_embed")(actions.astype(self.dtype))
         fut = embed(future)  # [B, h, N, C]
         x = jnp.concatenate([act[:, :, None], fut], axis=2).reshape(b, h * (n + 1), c)

@@ -114,6 +114,7 @@ class NavWorldModel:
             last_frame_hint=config.last_frame_hint,
             token_embed_kind=config.token_embed,
             levels=config.levels,
+            action_scale=config.action_scale,
         )
 
     # -- static facts ------------------------------------------------------------------------

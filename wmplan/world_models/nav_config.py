@@ -14,6 +14,7 @@ from typing import Any
 from wmplan.nn.layers import check_attention
 from wmplan.nn.token_embed import check_token_embed
 from wmplan.world_models import fsq_head, maskgit
+from wmplan.world_models.action_scale import check_action_scale
 from wmplan.world_models.fsq_head import HEADS as HEADS
 
 PRESETS = ("tiny", "small", "paper")
@@ -49,6 +50,10 @@ class NavConfig:
         cross-attention. Not in the paper (docs/world_models.md says why and what it does).
       token_embed: input embedding of the token ids, "table" (one row per id) or "digits"
         (the sum of one row per FSQ channel level; prod(levels) = V; wmplan/nn/token_embed.py).
+      action_scale: A positive floats the action is divided by before its embedding, so the
+        network sees each channel in about [-1, 1] whatever its units; None: the raw action.
+        `train_world_model` sets it from the dataset's action bounds unless the run's
+        overrides give one (wmplan/world_models/action_scale.py).
     """
 
     num_tokens: int = 16
@@ -72,6 +77,7 @@ class NavConfig:
     attention: str = "xla"
     last_frame_hint: bool = False
     token_embed: str = "table"
+    action_scale: tuple[float, ...] | None = None
 
     def __post_init__(self):
         ints = ("num_tokens", "vocab_size", "context", "action_dim", "depth", "dim", "mlp_dim")
@@ -120,6 +126,9 @@ class NavConfig:
             raise ValueError(
                 f"NavConfig.last_frame_hint must be a bool; got {self.last_frame_hint!r}"
             )
+
+        scale = check_action_scale("NavConfig", self.action_scale, self.action_dim)
+        object.__setattr__(self, "action_scale", scale)
 
     @property
     def num_decode_steps(self) -> int:

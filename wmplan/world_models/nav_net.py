@@ -172,6 +172,7 @@ class NavCDiT(nn.Module):
     last_frame_hint: bool = False
     token_embed_kind: str = "table"
     levels: tuple[int, ...] | None = None
+    action_scale: tuple[float, ...] | None = None  # the action is divided by it (NavConfig)
 
     def setup(self):
         dim, dtype = self.dim, self.dtype
@@ -213,6 +214,8 @@ class NavCDiT(nn.Module):
         iterations share them (`NavWorldModel.step_from_cache` computes them once a frame).
         """
         time = timestep_embedding(rel_time, _TIME_FEATURES).astype(self.dtype)
+        if self.action_scale is not None:
+            action = action / jnp.asarray(self.action_scale, jnp.float32)  # ~[-1, 1]
         cond = self.action_embed(action.astype(self.dtype)) + self.time_embed(time)  # [B, C]
         blocks = tuple(block.modulations(cond, self.num_tokens) for block in self.blocks)
         return FrameCondition(blocks=blocks, final=self.final_modulation(cond))
