@@ -14,15 +14,10 @@ due precision $B sweep --sweeps precision --preset small paper --out $D
 due size $B sweep --sweeps size --out $D
 D=/tmp/g24
 due scaled $B planning --preset scaled --tokens 8 16 --costs latent --out $D/planning_scaled.json
-due manip_ctxkv python3 -m benchmarks.world_models --kinds manip --presets small \
-    --heads factorized full --tokens 16 64 --batches 1 240 --repeats 10 \
-    --out $D/world_models_manip_small_ctxkv.json
-due train_small $B train --what target compact world-model --preset small --batch-size 64 \
-    --out $D/train_small.json
-due train_wm $B train --what world-model --preset paper scaled --batch-size 64 \
-    --out $D/train_wm.json
-due train_tok_paper $B train --what target compact --preset paper --batch-size 32 \
-    --out $D/train_tok_paper.json
+due manip_ctxkv python3 -m benchmarks.world_models --kinds manip --presets small --heads factorized full --tokens 16 64 --batches 1 240 --repeats 10 --out $D/world_models_manip_small_ctxkv.json
+due train_small $B train --what target compact world-model --preset small --batch-size 64 --out $D/train_small.json
+due train_wm $B train --what world-model --preset paper scaled --batch-size 64 --out $D/train_wm.json
+due train_tok_paper $B train --what target compact --preset paper --batch-size 32 --out $D/train_tok_paper.json
 } > $OUT/c24.log 2>&1
 (cd /tmp/sw && tar czf $OUT/sw.tgz $(ls *.json *.png *.done 2>/dev/null))
 (cd /tmp/g24 && tar czf $OUT/g24.tgz $(ls *.json *.png *.done 2>/dev/null) 2>/dev/null)
