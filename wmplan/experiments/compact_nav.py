@@ -178,7 +178,9 @@ PRESETS: dict[str, NavExperiment] = {
         rollouts=2,
         closed_loop_episodes=8,
         closed_loop_steps=12,
-        closed_loop_on=("compact16", "compact8"),  # the 64-token baseline: ~6x the CPU time
+        # The cheapest row only: each closed loop is a ~70-85-s compile on 2 cores, and the
+        # quickstart must stay within 15 minutes on slow days (14 min 52 s with two, 12-24).
+        closed_loop_on=("compact8",),
         tokenizer_eval_frames=64,
         latency_repeats=5,
     ),  # fmt: skip
