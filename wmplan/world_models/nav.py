@@ -7,7 +7,7 @@ frames of N tokens) and the action a_t = (dx, dy, dyaw):
   history i32 [B, tau, N] --(history mask M: some tokens -> mask id V)--> embed over V + 1 ids
       + token position + frame position  ->  per layer: LN -> K, V   (the "history cache")
   future  i32 [B, N] (mask id V where unknown) -> embed + token position + future-frame position
-  cond = MLP(action) + MLP(sincos(rel_time))       (rel_time f32 [B], default 1 frame ahead)
+  cond = MLP(action / action_scale) + MLP(sincos(rel_time))  (rel_time f32 [B], default 1 ahead)
   depth x CDiT block, each adaLN-Zero-modulated by cond:
       x += g1 * SelfAttn(mod(LN(x)))                    over the N future tokens
       x += g2 * CrossAttn(q = mod(LN(x)), K, V)         to the tau * N history tokens
