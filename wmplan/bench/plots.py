@@ -34,7 +34,7 @@ def _label(r: dict) -> str:
     return f"{r['size']} {r['tokenizer']}-{r['tokens']} {r['head'][:4]} {r['cost']}"
 
 
-def _save(fig, path: str | pathlib.Path) -> str:
+def save_figure(fig, path: str | pathlib.Path) -> str:
     """Writes `fig` to `path` through a temporary file (no half-written picture)."""
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -70,7 +70,7 @@ def breakdown(rows: list[dict], path: str) -> str | None:
     ax.set_title("Planning latency breakdown (one act; rest = CEM + overhead)")
     handles = [Patch(color=f"C{j}", label=name) for j, name in enumerate(names)]
     ax.legend(handles=handles, loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=8)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def latency_vs_tokens(rows: list[dict], path: str) -> str | None:
@@ -100,7 +100,7 @@ def latency_vs_tokens(rows: list[dict], path: str) -> str | None:
     ax.set_ylabel("ms per plan (dashed: FLOPs / matmul ceiling)")
     ax.legend(fontsize=8)
     ax.set_title("Plan latency vs tokens")
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def sweep(rows: list[dict], name: str, path: str) -> str | None:
@@ -143,7 +143,7 @@ def sweep(rows: list[dict], name: str, path: str) -> str | None:
         f"sweep {name}: {base['size']} {base['tokenizer']}-{base['tokens']} "
         f"{base['head']} {base['cost']} (device: {base.get('device', '')})"
     )
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def load_ate(path: str | pathlib.Path) -> dict[tuple[str, int], float]:
@@ -186,7 +186,7 @@ def ate_latency_bubbles(
     ax.set_xlabel("ms per plan (log)")
     ax.set_ylabel("ATE (m)")
     ax.set_title(title, fontsize=9)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def bubble(rows: list[dict], ate: dict[tuple[str, int], float], path: str) -> str | None:

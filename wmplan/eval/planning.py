@@ -295,10 +295,9 @@ def _candidate_frames(agent: Agent, result: dict, pairs: int, key: jax.Array) ->
 
 
 def _plot_trajectories(result: dict, path: pathlib.Path, count: int = 8) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from wmplan.bench.plots import save_figure  # (selects the Agg backend)
 
     n = min(count, len(result["pred"]))
     fig, axes = plt.subplots(1, n, figsize=(2.2 * n, 2.4), squeeze=False)
@@ -313,11 +312,7 @@ def _plot_trajectories(result: dict, path: pathlib.Path, count: int = 8) -> None
         ax.set_title(f"ATE {result['ate'][i]:.2f} m", fontsize=8)
         ax.tick_params(labelsize=6)
     axes[0][0].legend(fontsize=6)
-    fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    os.replace(tmp, path)
+    save_figure(fig, path)
 
 
 def evaluate_closed_loop(
