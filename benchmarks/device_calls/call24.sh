@@ -4,12 +4,11 @@ CALL=24; source "$(dirname "$0")/env.sh"
 # agents, precision and size sweeps, then "GPU commands" rows 8 (the scaled model's plans),
 # 15 (manip context K/V once a window), 12 and 13 (training throughput). Each is a `due`
 # stage (due.sh): run the call up to three times on one warm machine; a fresh machine starts
-# over, so drop the stages RESULTS.md already has before running it again on one.
+# over, so drop the stages RESULTS.md already has before running it again on one (the
+# horizon and agents sweeps ran on an H200 in the seventeenth session and are dropped).
 D=/tmp/sw; source benchmarks/device_calls/due.sh
 mkdir -p /tmp/g24
 {
-due horizon $B sweep --sweeps horizon --out $D
-due agents $B sweep --sweeps agents --heads factorized --out $D
 due precision $B sweep --sweeps precision --preset small paper --out $D
 due size $B sweep --sweeps size --out $D
 D=/tmp/g24
