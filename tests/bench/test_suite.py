@@ -221,3 +221,23 @@ def test_ceiling_and_floor(tmp_path):
     assert timing.output_paths(tmp_path, "planning")[0] == tmp_path / "planning.json"
     s = timing.summarize_ms([0.001, 0.003, 0.002])
     assert (s["median_ms"], s["min_ms"], s["max_ms"], s["repeats"]) == (2.0, 1.0, 3.0, 3)
+
+
+def test_save_figure_writes_a_whole_png_or_nothing(tmp_path):
+    import matplotlib.pyplot as plt
+
+    from wmplan.bench.plots import save_figure
+
+    fig, ax = plt.subplots()
+    ax.plot([0, 1], [1, 0])
+    out = save_figure(fig, tmp_path / "sub" / "ok.png")
+    assert (tmp_path / "sub" / "ok.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert out == str(tmp_path / "sub" / "ok.png")
+    assert not plt.fignum_exists(fig.number)  # closed
+
+    fig, ax = plt.subplots()
+    ax.set_title("$\\notacommand$")  # mathtext fails while drawing
+    with pytest.raises(ValueError):
+        save_figure(fig, tmp_path / "bad.png")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["sub"]
+    assert not plt.fignum_exists(fig.number)

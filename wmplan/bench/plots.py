@@ -23,6 +23,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.patches import Patch  # noqa: E402
 
+from wmplan.data.atomic import _atomic_write  # noqa: E402
+
 _PARTS = ("encode", "rollout", "decode", "cost", "rest")
 
 
@@ -35,14 +37,18 @@ def _label(r: dict) -> str:
 
 
 def save_figure(fig, path: str | pathlib.Path) -> str:
-    """Writes `fig` to `path` through a temporary file (no half-written picture)."""
+    """Writes `fig` to `path` as a PNG through a temporary file, then closes it.
+
+    `wmplan.data.atomic`'s write: a failed draw leaves neither a half-written picture nor
+    the temporary file.
+    """
     path = pathlib.Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.tight_layout()
-    tmp = path.with_suffix(".tmp.png")
-    fig.savefig(tmp, dpi=120)
-    plt.close(fig)
-    tmp.replace(path)
+    try:
+        fig.tight_layout()
+        _atomic_write(path, lambda f: fig.savefig(f, format="png", dpi=120))
+    finally:
+        plt.close(fig)
     return str(path)
 
 
