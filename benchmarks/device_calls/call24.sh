@@ -5,12 +5,11 @@ CALL=24; source "$(dirname "$0")/env.sh"
 # 15 (manip context K/V once a window), 12 and 13 (training throughput). Each is a `due`
 # stage (due.sh): run the call up to three times on one warm machine; a fresh machine starts
 # over, so drop the stages RESULTS.md already has before running it again on one (the
-# horizon and agents sweeps ran on an H200 in the seventeenth session and are dropped).
+# horizon and agents sweeps ran on an H200 in the seventeenth session, the precision and size
+# sweeps on an H100 in the eighteenth, and are dropped).
 D=/tmp/sw; source benchmarks/device_calls/due.sh
 mkdir -p /tmp/g24
 {
-due precision $B sweep --sweeps precision --preset small paper --out $D
-due size $B sweep --sweeps size --out $D
 D=/tmp/g24
 due scaled $B planning --preset scaled --tokens 8 16 --costs latent --out $D/planning_scaled.json
 due manip_ctxkv python3 -m benchmarks.world_models --kinds manip --presets small --heads factorized full --tokens 16 64 --batches 1 240 --repeats 10 --out $D/world_models_manip_small_ctxkv.json
