@@ -6,12 +6,13 @@ CALL=24; source "$(dirname "$0")/env.sh"
 # stage (due.sh): run the call up to three times on one warm machine; a fresh machine starts
 # over, so drop the stages RESULTS.md already has before running it again on one (the
 # horizon and agents sweeps ran on an H200 in the seventeenth session, the precision and size
-# sweeps on an H100 in the eighteenth, and are dropped).
+# sweeps on an H100 in the eighteenth, and are dropped; so is the `scaled` 8-token plan, which
+# ran on an H200 in the eighteenth: `results/planning_scaled_h200_partial.json`).
 D=/tmp/sw; source benchmarks/device_calls/due.sh
 mkdir -p /tmp/g24
 {
 D=/tmp/g24
-due scaled $B planning --preset scaled --tokens 8 16 --costs latent --out $D/planning_scaled.json
+due scaled $B planning --preset scaled --tokens 16 --costs latent --out $D/planning_scaled16.json
 due manip_ctxkv python3 -m benchmarks.world_models --kinds manip --presets small --heads factorized full --tokens 16 64 --batches 1 240 --repeats 10 --out $D/world_models_manip_small_ctxkv.json
 due train_small $B train --what target compact world-model --preset small --batch-size 64 --out $D/train_small.json
 due train_wm $B train --what world-model --preset paper scaled --batch-size 64 --out $D/train_wm.json
