@@ -241,3 +241,35 @@ def test_save_figure_writes_a_whole_png_or_nothing(tmp_path):
         save_figure(fig, tmp_path / "bad.png")
     assert sorted(p.name for p in tmp_path.iterdir()) == ["sub"]
     assert not plt.fignum_exists(fig.number)
+
+
+def _sweep_row(size, value, ms):
+    act = {"median_ms": ms, "p10_ms": ms, "p90_ms": ms, "memory": {"total": 2**20}}
+    return {
+        "sweep": "precision", "sweep_value": value, "size": size, "tokenizer": "compact",
+        "tokens": 16, "head": "full", "cost": "latent", "act": act, "error": None,
+        "floor": {"floor_ms": ms / 4}, "device_peak_bytes": None,
+    }  # fmt: skip
+
+
+def test_sweep_plot_draws_one_line_per_model_size(tmp_path):
+    from wmplan.bench import plots
+
+    rows = [
+        _sweep_row(size, value, ms)
+        for size, value, ms in [
+            ("small", "float32", 219.0),
+            ("small", "bfloat16", 121.0),
+            ("paper", "float32", 571.0),
+            ("paper", "bfloat16", 289.0),
+        ]
+    ]
+    values, lines = plots.sweep_lines(rows, "precision")
+    assert values == ["float32", "bfloat16"]
+    assert {k: [x for x, _ in v] for k, v in lines.items()} == {"small": [0, 1], "paper": [0, 1]}
+    assert [r["act"]["median_ms"] for _, r in lines["paper"]] == [571.0, 289.0]
+    # the size sweep is one line over the sizes
+    sized = [{**r, "sweep": "size", "sweep_value": r["size"]} for r in rows[::2]]
+    assert list(plots.sweep_lines(sized, "size")[1]) == ["all"]
+    path = plots.sweep(rows, "precision", str(tmp_path / "p.png"))
+    assert (tmp_path / "p.png").read_bytes()[:4] == b"\x89PNG" and path.endswith("p.png")

@@ -4,7 +4,8 @@
   grouped horizontal bars on a log axis (CompACT Fig. 1);
 * `latency_vs_tokens`: act latency (median, p10-p90 bars) against tokens per frame, one line
   per (size, head, cost), the compute floor dashed;
-* `sweep`: act latency against the swept setting, with the floor, and the plan's peak memory;
+* `sweep`: act latency against the swept setting, with the floor, and the plan's peak memory,
+  one line per model size when a sweep ran over several;
 * `bubble`: planning quality (ATE) against latency, bubble area = peak memory (CompACT
   Fig. 8), when a planning-quality JSON is given (`load_ate`); `ate_latency_bubbles` draws
   it, for the nav experiment too (`wmplan.eval.planning.plot_ate_latency`).
@@ -109,46 +110,76 @@ def latency_vs_tokens(rows: list[dict], path: str) -> str | None:
     return save_figure(fig, path)
 
 
+def sweep_lines(rows: list[dict], name: str) -> tuple[list, dict[str, list[tuple]]]:
+    """The swept values in run order and, per line (model size; one line for the size
+    sweep), its points as (x, row): x is the value if numeric, else its index in `values`."""
+    values = list(dict.fromkeys(r["sweep_value"] for r in rows))
+    numeric = all(isinstance(v, int | float) for v in values)
+    at = {v: (v if numeric else i) for i, v in enumerate(values)}
+    groups: dict[str, list[tuple]] = {}
+    for r in rows:
+        key = "all" if name == "size" else r["size"]
+        groups.setdefault(key, []).append((at[r["sweep_value"]], r))
+    return values, groups
+
+
 def sweep(rows: list[dict], name: str, path: str) -> str | None:
-    """Act latency (and floor) and peak memory against the swept setting `name`."""
+    """Act latency (and floor) and peak memory against the swept setting `name`.
+
+    One line per model size when a sweep ran over several (`--preset small paper`), the
+    swept values on one shared axis.
+    """
     rows = [r for r in _ok(rows) if r.get("sweep") == name]
     if not rows:
         return None
-    values = [r["sweep_value"] for r in rows]
+    values, groups = sweep_lines(rows, name)
     numeric = all(isinstance(v, int | float) for v in values)
-    x = values if numeric else list(range(len(values)))
+    several = len(groups) > 1
     fig, (ax, mem) = plt.subplots(1, 2, figsize=(10, 4))
-    y = [r["act"]["median_ms"] for r in rows]
-    err = [
-        [v - r["act"]["p10_ms"] for v, r in zip(y, rows, strict=True)],
-        [r["act"]["p90_ms"] - v for v, r in zip(y, rows, strict=True)],
-    ]
-    ax.errorbar(x, y, yerr=err, marker="o", capsize=3, label="measured (median, p10-p90)")
-    floor = [(r.get("floor") or {}).get("floor_ms") for r in rows]
-    if all(f is not None for f in floor):
-        ax.plot(x, floor, "--", label="floor: FLOPs / matmul ceiling")
-    total = [r["act"]["memory"]["total"] for r in rows]
-    if all(t is not None for t in total):
-        mem.plot(x, [t / 2**20 for t in total], marker="s", label="XLA memory analysis")
-    peaks = [r.get("device_peak_bytes") for r in rows]
-    if any(p is not None for p in peaks):
-        xs = [xi for xi, p in zip(x, peaks, strict=True) if p is not None]
-        mem.plot(xs, [p / 2**20 for p in peaks if p is not None], "^", label="device peak")
+    for i, (size, points) in enumerate(groups.items()):
+        tag = f"{size}: " if several else ""
+        x = [xi for xi, _ in points]
+        rs = [r for _, r in points]
+        y = [r["act"]["median_ms"] for r in rs]
+        err = [
+            [v - r["act"]["p10_ms"] for v, r in zip(y, rs, strict=True)],
+            [r["act"]["p90_ms"] - v for v, r in zip(y, rs, strict=True)],
+        ]
+        ax.errorbar(
+            x, y, yerr=err, marker="o", capsize=3, color=f"C{i}",
+            label=f"{tag}measured (median, p10-p90)",
+        )  # fmt: skip
+        floor = [(r.get("floor") or {}).get("floor_ms") for r in rs]
+        if all(f is not None for f in floor):
+            ax.plot(x, floor, "--", color=f"C{i}", alpha=0.7, label=f"{tag}floor: FLOPs / ceiling")
+        total = [r["act"]["memory"]["total"] for r in rs]
+        if all(t is not None for t in total):
+            mem.plot(
+                x, [t / 2**20 for t in total], marker="s", color=f"C{i}",
+                label=f"{tag}XLA memory analysis",
+            )  # fmt: skip
+        peaks = [(xi, r.get("device_peak_bytes")) for xi, r in zip(x, rs, strict=True)]
+        peaks = [(xi, p) for xi, p in peaks if p is not None]
+        if peaks:
+            mem.plot(
+                [xi for xi, _ in peaks], [p / 2**20 for _, p in peaks], "^", color=f"C{i}",
+                alpha=0.6, label=f"{tag}device peak",
+            )  # fmt: skip
     for a in (ax, mem):
         a.set_xlabel(name)
         if numeric and min(values) > 0 and max(values) / min(values) >= 8:
             a.set_xscale("log", base=2)
         if not numeric:
-            a.set_xticks(x, [str(v) for v in values])
+            a.set_xticks(list(range(len(values))), [str(v) for v in values])
         a.legend(fontsize=8)
     ax.set_yscale("log")
     ax.set_ylabel("ms per plan")
     mem.set_ylabel("MiB per plan")
     base = rows[0]
-    fig.suptitle(
-        f"sweep {name}: {base['size']} {base['tokenizer']}-{base['tokens']} "
-        f"{base['head']} {base['cost']} (device: {base.get('device', '')})"
-    )
+    sizes = "/".join(groups) if several else ("" if name == "size" else base["size"])
+    what = [sizes, f"{base['tokenizer']}-{base['tokens']}", base["head"], base["cost"]]
+    what = " ".join(w for w in what if w)
+    fig.suptitle(f"sweep {name}: {what} (device: {base.get('device', '')})")
     return save_figure(fig, path)
 
 
