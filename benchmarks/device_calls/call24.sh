@@ -1,13 +1,11 @@
 CALL=24; source "$(dirname "$0")/env.sh"
-# What issue 7 still needs after the sixteenth session (2026-12-24, H100: every plan latency
-# of call22.sh and the wm_steps / rollouts sweeps ran through call23.sh): the horizon,
-# agents, precision and size sweeps, then "GPU commands" rows 8 (the scaled model's plans),
-# 15 (manip context K/V once a window), 12 and 13 (training throughput). Each is a `due`
-# stage (due.sh): run the call up to three times on one warm machine; a fresh machine starts
-# over, so drop the stages RESULTS.md already has before running it again on one (the
-# horizon and agents sweeps ran on an H200 in the seventeenth session, the precision and size
-# sweeps on an H100 in the eighteenth, and are dropped; so is the `scaled` 8-token plan, which
-# ran on an H200 in the eighteenth: `results/planning_scaled_h200_partial.json`).
+# What issue 7 still needs on a GPU after the eighteenth session (2026-12-24; every sweep has
+# run: horizon and agents on an H200 in the seventeenth, precision and size on an H100 in the
+# eighteenth, as did the `scaled` 8-token plan on an H200: results/planning_scaled_h200_partial.json):
+# "GPU commands" rows 8 (the scaled model's 16-token plan), 15 (manip context K/V once a
+# window), 12 and 13 (training throughput). Each is a `due` stage (due.sh): run the call up to
+# three times on one warm machine; a fresh machine starts over, so drop the stages RESULTS.md
+# already has before running it again on one.
 D=/tmp/sw; source benchmarks/device_calls/due.sh
 mkdir -p /tmp/g24
 {
